@@ -1,0 +1,74 @@
+"""Evaluation: trajectory, reconstruction and rendering metrics, timing and memory.
+
+Every metric follows the NICE-SLAM conventions (../shared/DESIGN.md, section 2) and reports the
+protocol it used.
+"""
+
+from neuv_slam.eval.image_metrics import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
+from neuv_slam.eval.lpips import (
+    LPIPS_INSTALL,
+    AlexLPIPS,
+    LPIPSUnavailable,
+    load_lpips_weights,
+    lpips,
+    lpips_available,
+    lpips_weights_path,
+)
+from neuv_slam.eval.reconstruction import (
+    cull_mesh,
+    icp_align,
+    observed_vertex_mask,
+    point_metrics,
+    reconstruction_metrics,
+    sample_surface,
+)
+from neuv_slam.eval.timing import (
+    StageTimer,
+    Timer,
+    module_mb,
+    peak_memory_mb,
+    peak_rss_mb,
+    throughput,
+)
+from neuv_slam.eval.trajectory import (
+    ate,
+    read_matrices,
+    read_tum,
+    rpe,
+    umeyama_rigid,
+    write_matrices,
+    write_tum,
+)
+
+__all__ = [
+    "LPIPS_INSTALL",
+    "MS_SSIM_WEIGHTS",
+    "AlexLPIPS",
+    "LPIPSUnavailable",
+    "StageTimer",
+    "Timer",
+    "ate",
+    "cull_mesh",
+    "icp_align",
+    "load_lpips_weights",
+    "lpips",
+    "lpips_available",
+    "lpips_weights_path",
+    "module_mb",
+    "ms_ssim",
+    "observed_vertex_mask",
+    "peak_memory_mb",
+    "peak_rss_mb",
+    "point_metrics",
+    "psnr",
+    "read_matrices",
+    "read_tum",
+    "reconstruction_metrics",
+    "rpe",
+    "sample_surface",
+    "ssim",
+    "throughput",
+    "umeyama_rigid",
+    "write_matrices",
+    "write_tum",
+]

@@ -1,0 +1,41 @@
+"""Ray-voxel sampling, SDF volume rendering and the rendering losses (docs/conventions.md, section 4)."""
+
+from neuv_slam.render.losses import (
+    LossWeights,
+    color_l1,
+    depth_l1,
+    free_space_loss,
+    sdf_loss,
+    total_loss,
+)
+from neuv_slam.render.raycast import LatticeSegments, lattice_segments, pack_valid, split_segments
+from neuv_slam.render.sampling import RayIntervals, RaySamples, ray_intervals, sample_rays
+from neuv_slam.render.volume import (
+    RenderOut,
+    field_at_samples,
+    first_crossing,
+    render_rays,
+    sdf_weights,
+)
+
+__all__ = [
+    "LatticeSegments",
+    "LossWeights",
+    "RayIntervals",
+    "RaySamples",
+    "RenderOut",
+    "color_l1",
+    "depth_l1",
+    "field_at_samples",
+    "first_crossing",
+    "free_space_loss",
+    "lattice_segments",
+    "pack_valid",
+    "ray_intervals",
+    "render_rays",
+    "sample_rays",
+    "sdf_loss",
+    "sdf_weights",
+    "split_segments",
+    "total_loss",
+]

@@ -1,0 +1,76 @@
+# The paper's settings (NeuV-SLAM on top of Vox-Fusion's defaults). Every other config inherits this file.
+# The schema with units is neuv_slam/config.py; tests check this file equals its defaults.
+device: cpu
+seed: 0
+
+data:
+  dataset: synthetic
+  start: 0
+  stride: 1
+  max_frames: -1
+  downscale: 1
+  max_depth: 0.0
+  crop_edge: 0
+  prefetch: 0
+
+map:
+  voxel_size: 0.2        # sparse voxels 0.2 m, dense voxels 0.1 m
+  multires: true
+  canny_low: 30
+  canny_high: 60
+  point_stride: 4
+  initial_capacity: 4096
+
+field:
+  feature_dim: 16
+  decoder_hidden: 32
+  decoder_layers: 3
+  sdf_activation: post   # tanh after trilinear interpolation (DVGO post-activation)
+  sdf_init: depth
+
+render:
+  step_size: 0.1         # x voxel edge = 2 cm
+  truncation: 0.05
+  max_samples: 96
+  max_depth: 10.0
+
+loss:
+  rgb: 0.5
+  depth: 1.0
+  sdf: 5000.0
+  free_space: 10.0
+
+tracking:
+  iters: 30
+  rays: 1024
+  lr: 0.01
+  border: 20
+  motion: zero           # previous pose as initial guess, as in the paper
+  outlier_factor: 10.0
+  early_stop: 1.0e-5
+
+mapping:
+  iters: 15
+  rays: 2048
+  lr_field: 0.005
+  lr_decoder: 0.005
+  lr_pose: 0.001
+  first_iters: 100
+  every: 1
+  window: 4
+  keyframe_policy: overlap
+  keyframe_interval: 10
+  keyframe_overlap: 0.7
+  refine_poses: true
+
+slam:
+  mode: sequential
+  max_lag: 2
+
+output:
+  mesh_spacing: 0.02
+  render_frames: 3
+  save_checkpoint: true
+
+eval:
+  render_every: 5

@@ -1,0 +1,4 @@
+inherit_from: scannet.yaml
+
+data:
+  root: data/scannet/scans/scene0059_00

@@ -1,0 +1,4 @@
+inherit_from: tum.yaml
+
+data:
+  root: data/TUM/rgbd_dataset_freiburg2_xyz

@@ -1,0 +1,9 @@
+# TUM RGB-D (scripts/download_tum.sh SEQUENCE). Intrinsics and distortion of freiburg 1/2/3 are chosen from
+# the folder name (rgbd_dataset_freiburgN_... or frN_...); data.fx/fy/cx/cy/distortion override them.
+inherit_from: ../base.yaml
+
+data:
+  dataset: tum
+  depth_scale: 5000.0
+  max_time_diff: 0.02    # as TUM's associate.py
+  undistort: true        # freiburg1/2 images are distorted; freiburg3 has zero coefficients (no-op)

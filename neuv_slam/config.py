@@ -1,0 +1,332 @@
+"""Typed run configuration: dataclass schema, YAML loading with inheritance, overrides, validation.
+
+A config file is YAML whose keys mirror the dataclasses below. `inherit_from: PATH` (relative to the
+including file; a list is merged in order) names parent files: the child overrides its parents and nested
+mappings are merged key by key. On top of the chain come an optional preset (`configs/presets/NAME.yaml`)
+and then command-line overrides `a.b=value`, parsed as YAML and typed by the schema. Every key is checked
+against the schema, so a typo is an error naming the key, the file it came from and the valid keys.
+
+The loading machinery is generic over dataclasses (neuv_slam/typed_yaml.py): adding a field to a
+section here is all it takes to make it loadable, overridable and type-checked.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from neuv_slam import typed_yaml
+from neuv_slam.typed_yaml import (
+    ConfigError,
+    build_dataclass,
+    leaf_sources,
+    load_yaml_chain,
+    nest,
+    overlay,
+)
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "DataConfig",
+    "EvalConfig",
+    "FieldConfig",
+    "LossConfig",
+    "MapConfig",
+    "MappingConfig",
+    "OutputConfig",
+    "RenderConfig",
+    "SlamConfig",
+    "SyntheticConfig",
+    "TrackingConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "load_config",
+    "parse_override",
+    "save_config",
+]
+
+DEFAULT_CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+RUN_INFO_KEY = "_run"  # top-level key of a saved config holding run metadata; ignored when loading
+
+
+# ---------------------------------------------------------------------------------------------------
+# Schema. Units in the comments; every field is a plain typed default so the loader can walk it.
+
+
+@dataclass
+class SyntheticConfig:
+    seed: int = 0  # scene generator seed (layout, textures, camera path)
+    n_frames: int = 120  # frames rendered along the camera path
+    width: int = 320  # image width, pixels
+    height: int = 240  # image height, pixels
+    fov_deg: float = 70.0  # horizontal field of view, degrees
+    depth_noise: float = 0.0  # std of Gaussian depth noise, metres
+    hole_fraction: float = 0.0  # fraction of depth pixels set invalid (0 = none)
+    cache_dir: str = "~/.cache/neuv_slam/synthetic"  # where generated scenes are kept and reused
+
+
+@dataclass
+class DataConfig:
+    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic"] = (
+        "synthetic"  # loader name
+    )
+    root: str = ""  # dataset folder (unused by synthetic)
+    start: int = 0  # first frame of the sequence used (index into the full sequence)
+    stride: int = 1  # use every stride-th frame
+    max_frames: int = -1  # number of frames used after slicing (-1 = all)
+    downscale: int = 1  # integer image shrink factor; intrinsics scaled as floats
+    fx: float | None = (
+        None  # focal length override, pixels (full resolution, before crop/downscale)
+    )
+    fy: float | None = None  # focal length override, pixels
+    cx: float | None = None  # principal point override, pixels
+    cy: float | None = None  # principal point override, pixels
+    depth_scale: float | None = None  # raw depth units per metre override (None = dataset default)
+    max_depth: float = 0.0  # depth beyond this is set invalid, metres (0 = keep all)
+    crop_edge: int = 0  # pixels cropped at each border before downscaling (intrinsics shifted)
+    max_time_diff: float = 0.02  # TUM rgb/depth/GT association tolerance, seconds
+    undistort: bool = False  # undistort rgb and depth with the lens distortion before use
+    distortion: list[float] | None = None  # OpenCV coefficients k1 k2 p1 p2 [k3] (None = dataset's)
+    prefetch: int = 0  # frames loaded ahead in a background thread (0 = off)
+    synthetic: SyntheticConfig = dataclasses.field(
+        default_factory=SyntheticConfig
+    )  # built-in scene options
+
+
+@dataclass
+class MapConfig:
+    voxel_size: float = 0.2  # sparse voxel edge, metres (dense voxels have half this edge)
+    multires: bool = True  # allocate dense voxels at Canny edge points (False = sparse only)
+    canny_low: float = 30  # Canny lower hysteresis threshold, 8-bit grey levels
+    canny_high: float = 60  # Canny upper hysteresis threshold, 8-bit grey levels
+    point_stride: int = 4  # pixel subsampling when allocating voxels from a frame
+    initial_capacity: int = 4096  # initial voxel/vertex table capacity (grows by doubling)
+
+
+@dataclass
+class FieldConfig:
+    feature_dim: int = 16  # colour feature channels per vertex
+    decoder_hidden: int = 32  # hidden width of the colour MLP
+    decoder_layers: int = 3  # layers of the colour MLP
+    sdf_activation: Literal["post", "pre", "none"] = (
+        "post"  # tanh after/before interpolation, or none
+    )
+    sdf_init: Literal["depth", "zero"] = "depth"  # new vertex SDF from the observed depth, or zero
+
+
+@dataclass
+class RenderConfig:
+    step_size: float = 0.1  # ray sampling step, fraction of the sparse voxel edge
+    truncation: float = 0.05  # SDF truncation distance, metres
+    max_samples: int = 96  # samples per ray at most
+    max_depth: float = 10.0  # far bound where depth is unknown, metres
+
+
+@dataclass
+class LossConfig:
+    rgb: float = 0.5  # weight of the colour L1 loss
+    depth: float = 1.0  # weight of the depth L1 loss
+    sdf: float = 5000.0  # weight of the SDF loss inside the truncation band
+    free_space: float = 10.0  # weight of the free-space loss in front of the band
+
+
+@dataclass
+class TrackingConfig:
+    iters: int = 30  # optimisation iterations per frame
+    rays: int = 1024  # rays sampled per iteration
+    lr: float = 0.01  # Adam learning rate on the se(3) pose update
+    border: int = 20  # pixels ignored at each image border when sampling rays
+    motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model
+    outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored
+    early_stop: float = 1e-5  # stop when the loss improves by less than this (relative)
+    device: str | None = None  # tracker device (None = top-level device)
+
+
+@dataclass
+class MappingConfig:
+    iters: int = 15  # optimisation iterations per mapping step
+    rays: int = 2048  # rays sampled per iteration over the window
+    lr_field: float = 0.005  # Adam learning rate of the voxel SDF and features
+    lr_decoder: float = 0.005  # Adam learning rate of the colour decoder
+    lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
+    first_iters: int = 100  # iterations on the first frame
+    every: int = 1  # map every n-th tracked frame
+    window: int = 4  # keyframes optimised with the current frame
+    keyframe_policy: Literal["interval", "overlap"] = "overlap"  # how keyframes are chosen
+    keyframe_interval: int = 10  # frames between keyframes (interval policy)
+    keyframe_overlap: float = 0.7  # new keyframe when overlap with the last drops below (overlap)
+    refine_poses: bool = True  # optimise keyframe poses (all but the first) while mapping
+    keyframe_pixel_fraction: float = 0.05  # share of a keyframe's valid pixels kept for mapping
+    device: str | None = None  # mapper device (None = top-level device)
+
+
+@dataclass
+class SlamConfig:
+    mode: Literal["sequential", "multiprocess"] = "sequential"  # one process, or tracker + mapper
+    max_lag: int = 2  # frames the tracker may run ahead of the mapper (multiprocess)
+
+
+@dataclass
+class OutputConfig:
+    dir: str = ""  # run folder ("" = outputs/<name>/<YYYYmmdd-HHMMSS>)
+    mesh_spacing: float = 0.02  # marching-cubes grid spacing, metres
+    render_frames: int = 3  # rendered-vs-real pictures saved
+    save_checkpoint: bool = True  # write the map checkpoint at the end
+
+
+@dataclass
+class EvalConfig:
+    gt_mesh: str = ""  # ground-truth mesh for reconstruction metrics ("" = none)
+    render_every: int = 5  # rendering metrics on every n-th frame
+    convergence_every_s: float = 0.0  # render a fixed view every this many seconds (0 = off)
+
+
+@dataclass
+class Config:
+    device: str = "cpu"  # torch device: cpu, cuda, cuda:N
+    seed: int = 0  # random seed of the run
+    name: str = ""  # run name ("" = the config file's stem)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    map: MapConfig = dataclasses.field(default_factory=MapConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
+    slam: SlamConfig = dataclasses.field(default_factory=SlamConfig)
+    output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Validation of values the types alone do not constrain.
+
+_DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
+
+
+def _validate(cfg: Config) -> None:
+    def check(ok: bool, key: str, expected: str, value: Any) -> None:
+        if not ok:
+            raise ConfigError(f"{key}: expected {expected}, got {value!r}")
+
+    for key, dev in [
+        ("device", cfg.device),
+        ("tracking.device", cfg.tracking.device),
+        ("mapping.device", cfg.mapping.device),
+    ]:
+        if dev is not None:
+            check(bool(_DEVICE_RE.match(dev)), key, "cpu, cuda, cuda:N or mps", dev)
+    d = cfg.data
+    check(d.start >= 0, "data.start", ">= 0", d.start)
+    check(d.stride >= 1, "data.stride", ">= 1", d.stride)
+    check(d.max_frames == -1 or d.max_frames >= 1, "data.max_frames", "-1 or >= 1", d.max_frames)
+    check(d.downscale >= 1, "data.downscale", ">= 1", d.downscale)
+    for name in ("fx", "fy", "depth_scale"):
+        value = getattr(d, name)
+        check(value is None or value > 0, f"data.{name}", "> 0 or null", value)
+    check(d.max_depth >= 0, "data.max_depth", ">= 0 (0 = keep all)", d.max_depth)
+    check(d.crop_edge >= 0, "data.crop_edge", ">= 0", d.crop_edge)
+    check(d.max_time_diff > 0, "data.max_time_diff", "> 0 seconds", d.max_time_diff)
+    check(
+        d.distortion is None or len(d.distortion) in (4, 5, 8),
+        "data.distortion",
+        "4, 5 or 8 OpenCV coefficients (k1 k2 p1 p2 [k3 ...])",
+        d.distortion,
+    )
+    check(d.prefetch >= 0, "data.prefetch", ">= 0", d.prefetch)
+    s = d.synthetic
+    check(s.n_frames >= 1, "data.synthetic.n_frames", ">= 1", s.n_frames)
+    check(
+        s.width >= 8 and s.height >= 8, "data.synthetic.width/height", ">= 8", (s.width, s.height)
+    )
+    check(0 < s.fov_deg < 180, "data.synthetic.fov_deg", "in (0, 180)", s.fov_deg)
+    check(s.depth_noise >= 0, "data.synthetic.depth_noise", ">= 0", s.depth_noise)
+    check(0 <= s.hole_fraction < 1, "data.synthetic.hole_fraction", "in [0, 1)", s.hole_fraction)
+    check(cfg.map.voxel_size > 0, "map.voxel_size", "> 0 metres", cfg.map.voxel_size)
+    check(cfg.map.point_stride >= 1, "map.point_stride", ">= 1", cfg.map.point_stride)
+    check(cfg.map.initial_capacity >= 1, "map.initial_capacity", ">= 1", cfg.map.initial_capacity)
+    check(cfg.render.step_size > 0, "render.step_size", "> 0", cfg.render.step_size)
+    check(cfg.render.truncation > 0, "render.truncation", "> 0 metres", cfg.render.truncation)
+    check(cfg.render.max_samples >= 1, "render.max_samples", ">= 1", cfg.render.max_samples)
+    for section, names in [("tracking", ("iters", "rays")), ("mapping", ("rays", "every"))]:
+        for name in names:
+            value = getattr(getattr(cfg, section), name)
+            check(value >= 1, f"{section}.{name}", ">= 1", value)
+    check(cfg.mapping.iters >= 0, "mapping.iters", ">= 0", cfg.mapping.iters)
+    check(cfg.mapping.window >= 0, "mapping.window", ">= 0", cfg.mapping.window)
+    check(cfg.slam.max_lag >= 1, "slam.max_lag", ">= 1", cfg.slam.max_lag)
+    check(cfg.output.mesh_spacing > 0, "output.mesh_spacing", "> 0 metres", cfg.output.mesh_spacing)
+    check(cfg.eval.render_every >= 1, "eval.render_every", ">= 1", cfg.eval.render_every)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Public entry points.
+
+
+def _find_preset(name: str, config_path: Path) -> Path:
+    """A .yaml path as given, else presets/NAME.yaml in a folder above the config or in configs/."""
+    candidate = Path(name)
+    if candidate.suffix in (".yaml", ".yml") and candidate.is_file():
+        return candidate
+    search = [p / "presets" for p in config_path.resolve().parents] + [
+        DEFAULT_CONFIG_DIR / "presets"
+    ]
+    for folder in search:
+        if (folder / f"{name}.yaml").is_file():
+            return folder / f"{name}.yaml"
+    known = sorted({p.stem for folder in search if folder.is_dir() for p in folder.glob("*.yaml")})
+    raise ConfigError(f"unknown preset {name!r}; available presets: {', '.join(known) or 'none'}")
+
+
+def config_from_dict(data: dict, sources: dict[str, str] | None = None) -> Config:
+    """Build and validate a Config from a nested dict (missing keys take the schema defaults)."""
+    cfg = build_dataclass(Config, data, sources or {})
+    _validate(cfg)
+    return cfg
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`section.key=value` -> (dotted key, value typed for the Config schema)."""
+    return typed_yaml.parse_override(text, Config)
+
+
+def load_config(
+    path: str | Path, overrides: typing.Sequence[str] = (), preset: str | None = None
+) -> Config:
+    """Load a YAML config with its inherit_from chain, an optional preset, then `key=value` overrides.
+
+    Raises ConfigError naming the offending key and file for unknown keys, wrong types and bad values.
+    """
+    path = Path(path)
+    data, sources = load_yaml_chain(path, ignore=(RUN_INFO_KEY,))
+    if preset:
+        preset_chain = load_yaml_chain(_find_preset(preset, path), ignore=(RUN_INFO_KEY,))
+        data, sources = overlay(data, sources, *preset_chain)
+    for text in overrides:
+        key, value = parse_override(text)
+        child = nest(key, value)
+        data, sources = overlay(data, sources, child, leaf_sources(child, f"--set {text}"))
+    cfg = config_from_dict(data, sources)
+    if not cfg.name:
+        cfg.name = path.stem
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Plain nested dict of a Config (lists and scalars only), loadable by config_from_dict."""
+    return dataclasses.asdict(cfg)
+
+
+def save_config(cfg: Config, path: str | Path, extra: dict | None = None) -> None:
+    """Write the resolved config as YAML; `extra` (e.g. git commit) goes under the ignored `_run` key."""
+    data = config_to_dict(cfg)
+    if extra:
+        data[RUN_INFO_KEY] = extra
+    Path(path).write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))

@@ -1,0 +1,137 @@
+"""A plain folder of your own RGB-D frames (format in README.md, "Your own data").
+
+    root/rgb/<name>.png|.jpg      colour, any size (all frames the same)
+    root/depth/<name>.png         single-channel depth, metres = value / depth_scale, 0 = invalid
+    root/intrinsics.yaml          fx, fy, cx, cy (pixels), depth_scale; optional distortion
+    root/poses.txt                optional: one camera-to-world 4x4 per line (16 numbers, row-major,
+                                  OpenCV axes x right, y down, z forward); a row of nan = unknown
+
+Colour and depth are paired by file name (without extension) and ordered by name, numerically when
+every name is an integer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import yaml
+
+from neuv_slam.datasets import register_dataset
+from neuv_slam.datasets.base import (
+    DatasetError,
+    RawImages,
+    RGBDDataset,
+    read_depth,
+    read_pose_lines,
+    read_rgb,
+)
+from neuv_slam.datasets.frame import Intrinsics
+
+__all__ = ["FolderDataset"]
+
+_RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
+_REQUIRED = ("fx", "fy", "cx", "cy", "depth_scale")
+_OPTIONAL = ("distortion",)
+
+
+@register_dataset("folder")
+class FolderDataset(RGBDDataset):
+    """Your own RGB-D frames in the folder format above."""
+
+    def _open(self) -> None:
+        for sub in ("rgb", "depth"):
+            if not (self.root / sub).is_dir():
+                raise DatasetError(
+                    f"missing folder {self.root / sub} (see README: own data format)"
+                )
+        rgb = {
+            p.stem: p for p in (self.root / "rgb").iterdir() if p.suffix.lower() in _RGB_SUFFIXES
+        }
+        depth = {p.stem: p for p in (self.root / "depth").iterdir() if p.suffix.lower() == ".png"}
+        if not rgb:
+            raise DatasetError(f"no .png/.jpg images in {self.root / 'rgb'}")
+        for stem in sorted(rgb.keys() ^ depth.keys()):
+            where = "depth" if stem in rgb else "rgb"
+            raise DatasetError(f"missing image file: {self.root / where / stem}.* (pair of {stem})")
+        names = sorted(rgb, key=int) if all(s.isdigit() for s in rgb) else sorted(rgb)
+        self._rgb = [rgb[s] for s in names]
+        self._depth = [depth[s] for s in names]
+        self._meta = self._read_intrinsics_file()
+        if self.cfg.depth_scale is None:
+            self.depth_scale = self._meta["depth_scale"]
+        poses_path = self.root / "poses.txt"
+        self._poses = read_pose_lines(poses_path, len(names)) if poses_path.is_file() else None
+
+    def _read_intrinsics_file(self) -> dict:
+        path = self.root / "intrinsics.yaml"
+        if not path.is_file():
+            raise DatasetError(f"missing intrinsics file: {path} (needs {', '.join(_REQUIRED)})")
+        try:
+            meta = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise DatasetError(f"{path}: invalid YAML: {e}") from e
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{path}: expected a mapping with {', '.join(_REQUIRED)}")
+        unknown = sorted(set(meta) - set(_REQUIRED) - set(_OPTIONAL))
+        if unknown:
+            raise DatasetError(
+                f"{path}: unknown key {unknown[0]!r}; valid keys: {', '.join(_REQUIRED + _OPTIONAL)}"
+            )
+        for key in _REQUIRED:
+            value = meta.get(key)
+            if isinstance(value, str):  # PyYAML reads exponents without a dot as strings
+                try:
+                    value = float(value)
+                except ValueError:
+                    pass
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise DatasetError(f"{path}: {key} must be a number, got {value!r}")
+            meta[key] = float(value)
+        dist = meta.get("distortion")
+        if dist is not None and not (
+            isinstance(dist, list)
+            and len(dist) in (4, 5, 8)
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in dist)
+        ):
+            raise DatasetError(f"{path}: distortion must be 4, 5 or 8 numbers, got {dist!r}")
+        if not math.isfinite(meta["depth_scale"]) or meta["depth_scale"] <= 0:
+            raise DatasetError(
+                f"{path}: depth_scale must be finite and > 0, got {meta['depth_scale']}"
+            )
+        return meta
+
+    def _raw_len(self) -> int:
+        return len(self._rgb)
+
+    def _raw_intrinsics(self) -> tuple[Intrinsics, str]:
+        img = cv2.imread(str(self._depth[0]), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise DatasetError(
+                f"cannot decode depth image (corrupt or unsupported format): {self._depth[0]}"
+            )
+        h, w = img.shape[:2]
+        m = self._meta
+        return Intrinsics(m["fx"], m["fy"], m["cx"], m["cy"], w, h), str(
+            self.root / "intrinsics.yaml"
+        )
+
+    def _raw_distortion(self) -> list[float] | None:
+        return self._meta.get("distortion")
+
+    def _read_images(self, raw_i: int) -> RawImages:
+        rgb_path, depth_path = self._rgb[raw_i], self._depth[raw_i]
+        return RawImages(
+            read_rgb(rgb_path),
+            read_depth(depth_path, self.depth_scale),
+            str(rgb_path),
+            str(depth_path),
+        )
+
+    def _raw_pose(self, raw_i: int) -> np.ndarray | None:
+        return None if self._poses is None else self._poses[raw_i]
+
+    @property
+    def has_gt(self) -> bool:
+        return self._poses is not None

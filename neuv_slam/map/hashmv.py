@@ -1,0 +1,465 @@
+"""hashMV: the two-level hash voxel map (docs/conventions.md, section 2).
+
+Sparse voxels have edge ``voxel_size`` (level 0), dense voxels half that (level 1). Every corner of either level
+lies on the dense lattice, so one vertex table keyed by dense-lattice integer coordinates numbers every corner
+once, shared across neighbouring voxels and across levels. The indices are ``TensorHashTable``s on the map's
+device; the per-voxel and per-vertex arrays grow by capacity doubling and are exposed as views of their used
+part, so ids are stable forever (the map only grows).
+
+Keys of a point: the dense key is ``floor(p / dense_size)`` and the sparse key is ``dense_key >> 1``
+(= ``floor(dense_key / 2)``, exact for negatives). Deriving the coarse key from the fine one, instead of dividing
+by ``voxel_size`` again, guarantees that a point's dense cell always lies inside its sparse cell, even for
+points that float rounding puts on a cell face (``point_voxel_keys`` gives both).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from neuv_slam.map.hashtable import GrowableRows, TensorHashTable
+from neuv_slam.map.keys import (
+    CORNER_OFFSETS,
+    MAX_ABS_KEY,
+    out_of_range,
+    pack_keys,
+    pack_unchecked,
+    point_keys,
+    unique_first,
+    weighted_sum3,
+)
+
+__all__ = ["AllocResult", "HashMV"]
+
+# Corners of a dense voxel reach key + 1 and of a sparse voxel 2 * (key >> 1) + 2; keeping dense keys within
+# +-(MAX_ABS_KEY - 3) keeps every corner packable (about +-105 km at 0.1 m).
+_MAX_DENSE_KEY = MAX_ABS_KEY - 3
+# The arrays that define a map (widths); everything else is an index rebuilt from them.
+_ARRAYS = {
+    "sparse_keys": 3,
+    "dense_keys": 3,
+    "sparse_vertices": 8,
+    "dense_vertices": 8,
+    "vertex_coords": 3,
+}
+
+
+class AllocResult(NamedTuple):
+    """Ids created by one ``HashMV.allocate`` call: (a,), (b,), (c,) int64, ascending and contiguous."""
+
+    new_sparse: torch.Tensor
+    new_dense: torch.Tensor
+    new_vertices: torch.Tensor
+
+
+def _check_int(x: torch.Tensor, name: str, what: str, width: int | None = None) -> None:
+    """Raise ValueError unless x is (N, width) int64, or (N,) int64 where width is None."""
+    shape_ok = x.dim() == 1 if width is None else (x.dim() == 2 and x.shape[1] == width)
+    if not shape_ok or x.dtype != torch.int64:
+        want = "(N,)" if width is None else f"(N, {width})"
+        raise ValueError(
+            f"HashMV.{name}: {what} must be {want} int64, got shape {tuple(x.shape)} dtype {x.dtype}"
+        )
+
+
+def _child(dense_keys: torch.Tensor) -> torch.Tensor:
+    """Octant of each dense cell in its sparse cell, CORNER_OFFSETS order: (N, 3) int64 -> (N,) int64."""
+    # & 1 on two's complement is the floor remainder, also for negative keys.
+    return weighted_sum3(dense_keys & 1, 1)
+
+
+def _decode(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Owner codes (2 * id + level, -1 = none) -> level (-1, 0, 1) and voxel id (-1 = none)."""
+    return torch.where(code >= 0, code & 1, -1), code >> 1  # -1 >> 1 stays -1
+
+
+class HashMV:
+    """Two-level voxel map: sparse voxels of edge ``voxel_size`` plus dense voxels of edge ``voxel_size / 2``.
+
+    With ``multires=False`` only sparse voxels are ever allocated (the single-resolution ablation).
+
+    Index layout: one hash table maps each occupied sparse *cell* (holding a sparse voxel, dense
+    voxels, or both) to a row with the cell's sparse voxel id and, for each of its 8 octants (the dense
+    cells inside it), the owner code ``2 * id + level`` of the voxel that owns that octant under the
+    ownership rule (-1 = none). A point query is one hash lookup and one gather; since every point
+    query goes through it, that table runs at load <= 1/4. A second table maps dense-lattice vertex
+    coordinates to vertex ids (used by allocation only).
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 0.2,
+        multires: bool = True,
+        device: torch.device | str = "cpu",
+        initial_capacity: int = 4096,
+    ) -> None:
+        if not voxel_size > 0:
+            raise ValueError(f"HashMV: voxel_size must be > 0 metres, got {voxel_size}")
+        if initial_capacity < 1:
+            raise ValueError(f"HashMV: initial_capacity must be >= 1, got {initial_capacity}")
+        self.voxel_size = float(voxel_size)
+        self.dense_size = self.voxel_size / 2
+        self.multires = bool(multires)
+        self.device = torch.device(device)
+        cap = int(initial_capacity)
+        self._cells = TensorHashTable(self.device, 4 * cap, max_load=0.25)
+        self._verts = TensorHashTable(self.device, 4 * cap)
+        self._cell_sparse = GrowableRows(1, self.device, cap)
+        self._owner = GrowableRows(8, self.device, cap)
+        self._arrays = {n: GrowableRows(w, self.device, 2 * cap) for n, w in _ARRAYS.items()}
+        self._corners = CORNER_OFFSETS.to(self.device)
+
+    # -- sizes and views (views of the used rows: read, never write) ----------------------------------
+    @property
+    def num_sparse(self) -> int:
+        return self._arrays["sparse_keys"].n
+
+    @property
+    def num_dense(self) -> int:
+        return self._arrays["dense_keys"].n
+
+    @property
+    def num_vertices(self) -> int:
+        return self._arrays["vertex_coords"].n
+
+    @property
+    def sparse_keys(self) -> torch.Tensor:
+        """(Ns, 3) int64 sparse voxel keys; row = sparse voxel id."""
+        return self._arrays["sparse_keys"].view()
+
+    @property
+    def dense_keys(self) -> torch.Tensor:
+        """(Nd, 3) int64 dense voxel keys; row = dense voxel id."""
+        return self._arrays["dense_keys"].view()
+
+    @property
+    def sparse_vertices(self) -> torch.Tensor:
+        """(Ns, 8) int64 vertex ids of each sparse voxel, CORNER_OFFSETS order."""
+        return self._arrays["sparse_vertices"].view()
+
+    @property
+    def dense_vertices(self) -> torch.Tensor:
+        """(Nd, 8) int64 vertex ids of each dense voxel, CORNER_OFFSETS order."""
+        return self._arrays["dense_vertices"].view()
+
+    @property
+    def vertex_coords(self) -> torch.Tensor:
+        """(V, 3) int64 dense-lattice coordinates of each vertex (position = coords * dense_size)."""
+        return self._arrays["vertex_coords"].view()
+
+    # -- keys ------------------------------------------------------------------------------------------
+    def _scaled(self, points: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
+        """points / dense_size, checked to be (N, 3) float and finite.
+
+        Also says whether every floor(q) is packable, so that the hot paths skip further range checks;
+        unpackable (very distant) points are not an error: they lie in no voxel.
+        """
+        if points.dim() != 2 or points.shape[1] != 3 or not points.is_floating_point():
+            raise ValueError(
+                f"HashMV.{name}: expected (N, 3) float points, got shape {tuple(points.shape)} "
+                f"dtype {points.dtype}"
+            )
+        q = points.to(self.device) / self.dense_size
+        if q.numel() == 0 or not out_of_range(q, MAX_ABS_KEY - 1):
+            return q, True
+        if out_of_range(q, 2.0**62):
+            point_keys(points, self.dense_size)  # raises the precise error
+        return q, False
+
+    def point_voxel_keys(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sparse and dense keys of points: (N, 3) float world metres -> ((N, 3), (N, 3)) int64.
+
+        dense = floor(p / dense_size) and sparse = dense >> 1; use this, not two ``point_keys`` calls,
+        wherever both levels must agree.
+        """
+        dense = torch.floor(self._scaled(points, "point_voxel_keys")[0]).to(torch.int64)
+        return dense >> 1, dense
+
+    def _rows_of(self, cell_keys: torch.Tensor, packable: bool = False) -> torch.Tensor:
+        """Row of each sparse cell (N, 3) int64, -1 where unoccupied (or beyond the packable range)."""
+        if packable or cell_keys.numel() == 0 or not out_of_range(cell_keys, MAX_ABS_KEY):
+            return self._cells.lookup(pack_unchecked(cell_keys))
+        ok = (cell_keys.abs() <= MAX_ABS_KEY).all(dim=1)
+        packed = torch.full((cell_keys.shape[0],), -1, dtype=torch.int64, device=self.device)
+        packed[ok] = pack_unchecked(cell_keys[ok])
+        return self._cells.lookup(packed)
+
+    def _owners(self, dense_keys: torch.Tensor, packable: bool = False) -> torch.Tensor:
+        """Owner code of each dense cell (N, 3) int64: 2 * id + level, -1 where no voxel covers it."""
+        rows = self._rows_of(dense_keys >> 1, packable)
+        flat = (rows * 8 + _child(dense_keys)).clamp(min=0)
+        return torch.where(rows >= 0, self._owner.data.view(-1).take(flat), -1)
+
+    # -- allocation ------------------------------------------------------------------------------------
+    def allocate(self, points: torch.Tensor, is_edge: torch.Tensor) -> AllocResult:
+        """Allocate voxels (and their corner vertices) for the points of one frame.
+
+        points: (N, 3) float world metres; is_edge: (N,) bool, the point's pixel is on a Canny edge.
+        Returns the ids created by this call (see AllocResult).
+
+        Semantics are those of this sequential loop ("first come, first served"): visit the edge points,
+        then the other points, each group in input order; skip a point already covered by the ownership
+        rule (it lies in an existing dense voxel, or else in an existing sparse voxel, existing including
+        voxels created earlier in the loop); otherwise create a dense voxel for an edge point (multires)
+        or a sparse voxel for any other point (every point with ``multires=False``). Voxel ids are handed
+        out in creation order, and each new voxel numbers its not yet known corners in CORNER_OFFSETS
+        order, so all dense voxels of a batch and their new corners come before the sparse ones.
+
+        Consequences: an edge point inside an existing sparse voxel creates nothing (the sparse voxel
+        covers it). An edge point and a non-edge point of one batch in the same new sparse cell: the edge
+        point creates its dense voxel first; the non-edge point is skipped if it lies in that dense voxel,
+        otherwise it creates the sparse voxel, which then overlaps the dense one (where both exist the
+        dense level owns space, see ``locate``).
+
+        Vectorised form: points are reduced to their distinct dense cells in first-visit order. A cell
+        holding an edge point is settled in the edge phase (after which it is covered either way), so the
+        sparse phase only sees cells without edge points, which no new dense voxel can cover. Cost:
+        sorts of the batch's keys, O(N log N), plus O(new); nothing grows with the map except the
+        amortised doubling of the tables.
+        """
+        q, _ = self._scaled(points, "allocate")
+        if is_edge.shape != (q.shape[0],) or is_edge.dtype != torch.bool:
+            raise ValueError(
+                f"HashMV.allocate: is_edge must be ({q.shape[0]},) bool, got shape "
+                f"{tuple(is_edge.shape)} dtype {is_edge.dtype}"
+            )
+        is_edge = is_edge.to(self.device)
+        dense = torch.floor(q).to(torch.int64)
+        if dense.numel() and out_of_range(dense, _MAX_DENSE_KEY):
+            limit = _MAX_DENSE_KEY * self.dense_size
+            raise ValueError(f"HashMV.allocate: points beyond +-{limit:.0f} m from the origin")
+        ns0, nd0, nv0 = self.num_sparse, self.num_dense, self.num_vertices
+
+        order = torch.cat([torch.nonzero(is_edge).squeeze(1), torch.nonzero(~is_edge).squeeze(1)])
+        first, _ = unique_first(pack_unchecked(dense[order]))
+        cells = dense[order[first]]
+        cell_edge = is_edge[order[first]] & self.multires
+        free = self._owners(cells, packable=True) < 0
+        new_dense = cells[cell_edge & free]
+        cand = (cells >> 1)[~cell_edge & free]
+        new_sparse = cand[unique_first(pack_unchecked(cand))[0]]
+
+        corners = torch.cat(
+            [new_dense[:, None, :] + self._corners, 2 * new_sparse[:, None, :] + 2 * self._corners]
+        ).reshape(-1, 3)
+        packed = pack_unchecked(corners)
+        vid = self._verts.lookup(packed)
+        missing = torch.nonzero(vid < 0).squeeze(1)
+        first_v, inv_v = unique_first(packed[missing])
+        vid[missing] = nv0 + inv_v
+        fresh = missing[first_v]
+        self._verts.insert(
+            packed[fresh], nv0 + torch.arange(fresh.numel(), device=self.device), check=False
+        )
+        vid = vid.reshape(-1, 8)
+        b = new_dense.shape[0]
+        for name, rows in (
+            ("vertex_coords", corners[fresh]),
+            ("dense_keys", new_dense),
+            ("dense_vertices", vid[:b]),
+            ("sparse_keys", new_sparse),
+            ("sparse_vertices", vid[b:]),
+        ):
+            self._arrays[name].append(rows)
+        dense_ids = torch.arange(nd0, self.num_dense, device=self.device)
+        sparse_ids = torch.arange(ns0, self.num_sparse, device=self.device)
+        self._index_voxels(new_dense, dense_ids, new_sparse, sparse_ids)
+        return AllocResult(
+            sparse_ids, dense_ids, torch.arange(nv0, self.num_vertices, device=self.device)
+        )
+
+    def _index_voxels(
+        self,
+        dense_keys: torch.Tensor,
+        dense_ids: torch.Tensor,
+        sparse_keys: torch.Tensor,
+        sparse_ids: torch.Tensor,
+    ) -> None:
+        """Enter new voxels (keys unique per level, not yet indexed) into the cell table and rows."""
+        packed = pack_unchecked(torch.cat([dense_keys >> 1, sparse_keys]))
+        rows = self._cells.lookup(packed)
+        missing = torch.nonzero(rows < 0).squeeze(1)
+        first, inv = unique_first(packed[missing])
+        r0, n_new = self._cell_sparse.n, first.numel()
+        rows[missing] = r0 + inv
+        self._cells.insert(
+            packed[missing[first]], r0 + torch.arange(n_new, device=self.device), check=False
+        )
+        self._cell_sparse.append(torch.full((n_new, 1), -1, dtype=torch.int64, device=self.device))
+        self._owner.append(torch.full((n_new, 8), -1, dtype=torch.int64, device=self.device))
+        b = dense_keys.shape[0]
+        owner = self._owner.data
+        owner[rows[:b], _child(dense_keys)] = 2 * dense_ids + 1
+        # A sparse voxel owns the octants of its cell that no dense voxel owns (dense codes are odd).
+        rs = rows[b:]
+        block = owner[rs]
+        owner[rs] = torch.where((block >= 0) & (block & 1 == 1), block, 2 * sparse_ids[:, None])
+        self._cell_sparse.data[rs, 0] = sparse_ids
+
+    # -- queries ---------------------------------------------------------------------------------------
+    def lookup_voxels(self, level: int, keys: torch.Tensor) -> torch.Tensor:
+        """Voxel ids of keys at one level: keys (N, 3) int64 -> (N,) int64, -1 where not allocated."""
+        if level not in (0, 1):
+            raise ValueError(
+                f"HashMV.lookup_voxels: level must be 0 (sparse) or 1 (dense), got {level}"
+            )
+        _check_int(keys, "lookup_voxels", "keys", 3)
+        keys = keys.to(self.device)
+        if level == 1:
+            lv, vid = _decode(self._owners(keys))
+            return torch.where(lv == 1, vid, -1)
+        rows = self._rows_of(keys)
+        return torch.where(rows >= 0, self._cell_sparse.data[rows.clamp(min=0), 0], -1)
+
+    def locate(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Owning voxel of each point (the dense voxel containing it wins over the sparse one).
+
+        points: (N, 3) float world metres. Returns level (N,) int64 in {-1 none, 0 sparse, 1 dense} and
+        voxel_id (N,) int64 at that level (-1 for none).
+        """
+        q, packable = self._scaled(points, "locate")
+        return _decode(self._owners(torch.floor(q).to(torch.int64), packable))
+
+    def coarse_occupied(self, sparse_cell_keys: torch.Tensor) -> torch.Tensor:
+        """Whether each sparse cell holds a sparse voxel or any dense voxel: (N, 3) int64 -> (N,) bool."""
+        _check_int(sparse_cell_keys, "coarse_occupied", "sparse_cell_keys", 3)
+        return self._rows_of(sparse_cell_keys.to(self.device)) >= 0
+
+    def _check_voxels(self, level: torch.Tensor, voxel_id: torch.Tensor, name: str) -> None:
+        _check_int(level, name, "level")
+        _check_int(voxel_id, name, "voxel_id")
+        if level.shape != voxel_id.shape:
+            raise ValueError(
+                f"HashMV.{name}: level {tuple(level.shape)} and voxel_id {tuple(voxel_id.shape)} "
+                "differ in length"
+            )
+        n_at = torch.where(level == 1, self.num_dense, self.num_sparse)
+        bad = ((level != 0) & (level != 1)) | (voxel_id < 0) | (voxel_id >= n_at)
+        if bool(bad.any()):
+            i = int(torch.nonzero(bad)[0])
+            raise ValueError(
+                f"HashMV.{name}: entry {i} (level {int(level[i])}, id {int(voxel_id[i])}) is not an "
+                f"allocated voxel ({self.num_sparse} sparse, {self.num_dense} dense)"
+            )
+
+    def _per_level(
+        self, level: torch.Tensor, voxel_id: torch.Tensor, sparse, dense
+    ) -> torch.Tensor:
+        """Rows of ``dense`` (level 1) or ``sparse`` (level 0) tables, gathered by voxel id."""
+        out = torch.empty((level.shape[0], sparse.shape[1]), dtype=sparse.dtype, device=self.device)
+        d = torch.nonzero(level == 1).squeeze(1)
+        s = torch.nonzero(level != 1).squeeze(1)
+        out[d] = dense.index_select(0, voxel_id.index_select(0, d))
+        out[s] = sparse.index_select(0, voxel_id.index_select(0, s))
+        return out
+
+    def voxel_vertex_ids(self, level: torch.Tensor, voxel_id: torch.Tensor) -> torch.Tensor:
+        """Corner vertex ids: level (N,) int64 in {0, 1}, voxel_id (N,) int64 -> (N, 8) int64."""
+        level, voxel_id = level.to(self.device), voxel_id.to(self.device)
+        self._check_voxels(level, voxel_id, "voxel_vertex_ids")
+        return self._per_level(level, voxel_id, self.sparse_vertices, self.dense_vertices)
+
+    def local_coords(
+        self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
+    ) -> torch.Tensor:
+        """Position of each point inside its voxel, uvw = (p - voxel origin) / voxel edge.
+
+        points: (N, 3) float world metres (differentiable); level, voxel_id: (N,) int64, valid voxels.
+        Returns (N, 3) in points' dtype, clamped to [0, 1] so that samples a rounding error outside their
+        voxel's faces stay on them (the clamp passes no gradient there).
+        """
+        q, _ = self._scaled(points, "local_coords")
+        level, voxel_id = level.to(self.device), voxel_id.to(self.device)
+        self._check_voxels(level, voxel_id, "local_coords")
+        origin = self._per_level(level, voxel_id, 2 * self.sparse_keys, self.dense_keys)
+        edge = torch.where(level == 1, 1.0, 2.0).to(q.dtype)[:, None]
+        return ((q - origin.to(q.dtype)) / edge).clamp(0.0, 1.0)
+
+    def vertex_positions(
+        self, vertex_ids: torch.Tensor, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
+        """World positions of vertices: vertex_ids (M,) int64 -> (M, 3) ``dtype`` metres."""
+        _check_int(vertex_ids, "vertex_positions", "vertex_ids")
+        vertex_ids = vertex_ids.to(self.device)
+        if vertex_ids.numel() and bool(
+            ((vertex_ids < 0) | (vertex_ids >= self.num_vertices)).any()
+        ):
+            raise ValueError(f"HashMV.vertex_positions: ids outside [0, {self.num_vertices})")
+        return self.vertex_coords.index_select(0, vertex_ids).to(dtype) * self.dense_size
+
+    # -- persistence and bookkeeping -------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """voxel_size, multires and the arrays of ``_ARRAYS`` (copies); indices are rebuilt on load."""
+        d: dict = {"voxel_size": self.voxel_size, "multires": self.multires}
+        d.update({n: a.view().clone() for n, a in self._arrays.items()})
+        return d
+
+    @classmethod
+    def from_state_dict(cls, d: dict, device: torch.device | str | None = None) -> HashMV:
+        """Rebuild a map saved by ``state_dict`` on ``device`` (default: where its tensors are).
+
+        Raises ValueError for a missing entry, a wrong shape, repeated keys, or corner ids that disagree
+        with the voxel keys and vertex coordinates.
+        """
+        missing = [n for n in ("voxel_size", "multires", *_ARRAYS) if n not in d]
+        if missing:
+            raise ValueError(f"HashMV.from_state_dict: missing entries {missing}")
+        device = torch.device(device) if device is not None else d["sparse_keys"].device
+        t = {n: d[n].to(device, torch.int64) for n in _ARRAYS}
+        count = {n: t[n].shape[0] for n in ("sparse_keys", "dense_keys", "vertex_coords")}
+        rows_like = {"sparse_vertices": "sparse_keys", "dense_vertices": "dense_keys"}
+        for n, width in _ARRAYS.items():
+            expect = (count[rows_like.get(n, n)], width)
+            if tuple(t[n].shape) != expect:
+                raise ValueError(
+                    f"HashMV.from_state_dict: '{n}' has shape {tuple(t[n].shape)}, expected {expect}"
+                )
+        for n in count:
+            if torch.unique(pack_keys(t[n])).numel() != count[n]:
+                raise ValueError(f"HashMV.from_state_dict: '{n}' holds repeated entries")
+        nv = count["vertex_coords"]
+        m = cls(float(d["voxel_size"]), bool(d["multires"]), device, max(1024, *count.values()))
+        for n, expect in (
+            ("sparse_vertices", 2 * t["sparse_keys"][:, None, :] + 2 * m._corners),
+            ("dense_vertices", t["dense_keys"][:, None, :] + m._corners),
+        ):
+            ids = t[n]
+            if ids.numel() and bool(((ids < 0) | (ids >= nv)).any()):
+                raise ValueError(f"HashMV.from_state_dict: '{n}' holds ids outside [0, {nv})")
+            if not torch.equal(t["vertex_coords"][ids], expect):
+                raise ValueError(
+                    f"HashMV.from_state_dict: '{n}' disagrees with the voxel keys and 'vertex_coords'"
+                )
+        m._verts.insert(pack_keys(t["vertex_coords"]), torch.arange(nv, device=device), check=False)
+        for n in _ARRAYS:
+            m._arrays[n].append(t[n])
+        m._index_voxels(
+            t["dense_keys"],
+            torch.arange(count["dense_keys"], device=device),
+            t["sparse_keys"],
+            torch.arange(count["sparse_keys"], device=device),
+        )
+        return m
+
+    def memory_stats(self) -> dict:
+        """Voxel counts per level, vertices, occupied sparse cells, and MB held by indices and id arrays
+        (allocated capacity). Vertex parameters (SDF, features) live with the field, not here."""
+        rows = (self._cell_sparse, self._owner, *self._arrays.values())
+        nbytes = self._cells.memory_bytes() + self._verts.memory_bytes()
+        nbytes += sum(r.data.numel() * r.data.element_size() for r in rows)
+        return {
+            "sparse_voxels": self.num_sparse,
+            "dense_voxels": self.num_dense,
+            "vertices": self.num_vertices,
+            "cells": self._cell_sparse.n,
+            "index_mb": nbytes / 2**20,
+        }
+
+    def to(self, device: torch.device | str) -> HashMV:
+        """Move the map to ``device`` in place; returns self."""
+        self.device = torch.device(device)
+        for x in (self._cells, self._verts, self._cell_sparse, self._owner, *self._arrays.values()):
+            x.to(self.device)
+        self._corners = self._corners.to(self.device)
+        return self

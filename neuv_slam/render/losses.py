@@ -1,0 +1,166 @@
+"""Rendering losses of tracking and mapping (the paper's loss plus Vox-Fusion's free-space term).
+
+Every distance is along the unit ray (docs/conventions.md, section 1): the observed ``depth_gt`` of a ray is
+its z-depth divided by ``z_per_t``, 0 where the sensor gave none. Rays are those kept by the sampler
+(``RaySamples.ray_index`` selects their observations). A ray ``mask`` (R,) bool removes rays from every term;
+rays with invalid depth are also removed from the depth, SDF and free-space terms.
+
+- colour: mean over rays and channels of |C - C_gt| (Vox-Fusion's mean, so its weight 0.5 keeps its meaning);
+- depth: mean over rays with valid depth of |D - D_gt|;
+- SDF: the paper's ``1/|R| sum_rays 1/|S_r| sum_{s in S_r} (s - (D_gt - t))^2`` over the samples S_r of a ray
+  inside the truncation band ``|D_gt - t| < st``; |R| counts the rays with valid depth;
+- free space: mean over samples in front of the band (``t < D_gt - st``) of ``(s - st)^2``, pulling them to
+  the truncation value as Vox-Fusion does.
+Empty terms are 0 (with a graph, so backward still works).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from neuv_slam.render.volume import RenderOut
+
+__all__ = ["LossWeights", "color_l1", "depth_l1", "free_space_loss", "sdf_loss", "total_loss"]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms (defaults: Vox-Fusion's rgb 0.5, depth 1, sdf 5000, free space 10)."""
+
+    rgb: float = 0.5
+    depth: float = 1.0
+    sdf: float = 5000.0
+    free_space: float = 10.0
+
+
+def _ray_mask(mask: torch.Tensor | None, n: int, device: torch.device) -> torch.Tensor:
+    if mask is None:
+        return torch.ones(n, dtype=torch.bool, device=device)
+    if mask.shape != (n,) or mask.dtype != torch.bool:
+        raise ValueError(f"losses: mask must be ({n},) bool, got {tuple(mask.shape)} {mask.dtype}")
+    return mask
+
+
+def _masked_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Mean of x over the True entries of m (broadcast to x); 0 when there are none."""
+    m = m.expand_as(x)
+    return torch.where(m, x, torch.zeros_like(x)).sum() / m.sum().clamp_min(1)
+
+
+def _check_samples(
+    sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor, depth_gt: torch.Tensor
+) -> None:
+    if sdf.dim() != 2 or t.shape != sdf.shape or valid.shape != sdf.shape:
+        raise ValueError(
+            f"losses: sdf, t, valid must be equal (R, S), got {tuple(sdf.shape)}, {tuple(t.shape)}, "
+            f"{tuple(valid.shape)}"
+        )
+    if depth_gt.shape != (sdf.shape[0],):
+        raise ValueError(f"losses: depth_gt must be ({sdf.shape[0]},), got {tuple(depth_gt.shape)}")
+
+
+def color_l1(
+    color: torch.Tensor, color_gt: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """color, color_gt: (R, 3) in [0, 1]; mask: (R,) bool or None. Returns () mean |color - color_gt|."""
+    if color.dim() != 2 or color.shape[1] != 3 or color_gt.shape != color.shape:
+        raise ValueError(
+            f"color_l1: expected two (R, 3) tensors, got {tuple(color.shape)}, {tuple(color_gt.shape)}"
+        )
+    m = _ray_mask(mask, color.shape[0], color.device)
+    return _masked_mean((color - color_gt).abs(), m[:, None])
+
+
+def depth_l1(
+    depth: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """depth, depth_gt: (R,) metres along the ray (depth_gt 0 = invalid); mask: (R,) bool or None.
+
+    Returns () mean |depth - depth_gt| over the rays with valid observed depth.
+    """
+    if depth.dim() != 1 or depth_gt.shape != depth.shape:
+        raise ValueError(
+            f"depth_l1: expected two (R,) tensors, got {tuple(depth.shape)}, {tuple(depth_gt.shape)}"
+        )
+    m = _ray_mask(mask, depth.shape[0], depth.device) & (depth_gt > 0)
+    return _masked_mean((depth - depth_gt).abs(), m)
+
+
+def sdf_loss(
+    sdf: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    depth_gt: torch.Tensor,
+    truncation: float,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """SDF against the observed distance inside the truncation band (the paper's per-ray mean, see above).
+
+    sdf, t: (R, S) metres; valid: (R, S) bool; depth_gt: (R,) metres along the ray, 0 = invalid;
+    truncation: st metres; mask: (R,) bool or None. Returns () m^2.
+    """
+    _check_samples(sdf, t, valid, depth_gt)
+    rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
+    target = depth_gt[:, None] - t
+    band = valid & rays[:, None] & (target.abs() < truncation)
+    sq = torch.where(band, (sdf - target) ** 2, torch.zeros_like(sdf))
+    per_ray = sq.sum(dim=1) / band.sum(dim=1).clamp_min(1)
+    return per_ray.sum() / rays.sum().clamp_min(1)
+
+
+def free_space_loss(
+    sdf: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    depth_gt: torch.Tensor,
+    truncation: float,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Samples in front of the band (t < depth_gt - st) pulled to s = st: mean (s - st)^2 over them.
+
+    Shapes as in ``sdf_loss``. Returns () m^2.
+    """
+    _check_samples(sdf, t, valid, depth_gt)
+    rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
+    front = valid & rays[:, None] & (t < depth_gt[:, None] - truncation)
+    return _masked_mean((sdf - truncation) ** 2, front)
+
+
+def total_loss(
+    render: RenderOut,
+    sdf: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    color_gt: torch.Tensor,
+    depth_gt: torch.Tensor,
+    truncation: float,
+    weights: LossWeights,
+    mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Weighted sum of the four terms.
+
+    render: RenderOut of the R rays (its ``ok`` also masks the colour and depth terms: a ray with no
+    weight has no rendered value); sdf, t, valid: (R, S) the samples rendered; color_gt: (R, 3);
+    depth_gt: (R,) metres along the ray, 0 = invalid; truncation: st metres; weights: LossWeights;
+    mask: (R,) bool or None. Returns (loss (), parts) with parts the unweighted terms "rgb", "depth",
+    "sdf", "free_space" (detached).
+    """
+    if not truncation > 0:
+        raise ValueError(f"total_loss: truncation must be > 0 metres, got {truncation}")
+    m = _ray_mask(mask, sdf.shape[0], sdf.device)
+    shown = m & render.ok
+    parts = {
+        "rgb": color_l1(render.color, color_gt, shown),
+        "depth": depth_l1(render.depth, depth_gt, shown),
+        "sdf": sdf_loss(sdf, t, valid, depth_gt, truncation, m),
+        "free_space": free_space_loss(sdf, t, valid, depth_gt, truncation, m),
+    }
+    loss = (
+        weights.rgb * parts["rgb"]
+        + weights.depth * parts["depth"]
+        + weights.sdf * parts["sdf"]
+        + weights.free_space * parts["free_space"]
+    )
+    return loss, {name: x.detach() for name, x in parts.items()}

@@ -1,0 +1,189 @@
+"""SDF volume rendering of ray samples (the paper's weights, Vox-Fusion's compositing).
+
+Per sample ``o_i = sigmoid(s_i / st) * sigmoid(-s_i / st)``: a bump of height 1/4 at the zero level set whose
+width is set by the truncation ``st`` (same units as s: metres, docs/conventions.md section 3). Depth and colour
+are the normalised sums ``D = sum(o d) / sum(o)``, ``C = sum(o c) / sum(o)``; ``d`` is the sample's distance
+along the unit ray, so D is too (convert with ``z_per_t`` for z-depth images).
+
+The paper's sums assume one step along the whole ray. With two levels the step changes along a ray (1 cm in
+dense voxels, 2 cm in sparse ones), and unweighted sums would pull D towards the densely sampled side: a
+plane at 30 degrees that straddles both levels renders up to 1 cm off. Passing ``delta`` (the length of ray
+each sample stands for, ``RaySamples.delta``) makes the sums quadratures of the continuous
+``int o t dt / int o dt``, which equal the paper's sums wherever the step is uniform.
+
+The weights have no transmittance: every zero crossing on a ray counts alike. ``surface_band`` optionally keeps
+only the samples near the first surface (Vox-Fusion masks the samples more than one truncation behind its first
+sign change; the paper also excludes points between the surface and the camera): samples farther than
+``surface_band`` metres along the ray from the first + to - crossing get weight 0; rays without such a crossing
+keep all samples. With ``delta`` the window edges are soft: a sample keeps the fraction of its cell
+``[t - delta / 2, t + delta / 2]`` inside the window, which removes the up to half-a-step bias that a hard edge
+gives when the weights are nearly flat across the window (oblique rays).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import torch
+
+from neuv_slam.render.sampling import RaySamples
+
+__all__ = [
+    "MIN_WEIGHT_SUM",
+    "FieldQuery",
+    "RenderOut",
+    "SampleMap",
+    "field_at_samples",
+    "first_crossing",
+    "render_rays",
+    "sdf_weights",
+]
+
+# Below this total weight a ray is reported as not rendered; float32 sigmoids underflow only near 1e-38.
+MIN_WEIGHT_SUM = 1e-10
+
+
+class RenderOut(NamedTuple):
+    """Rendered rays.
+
+    depth: (R,) metres along the ray; color: (R, 3); weights: (R, S) unnormalised o_i, times delta_i and the
+    surface-band coverage when given (0 on padding and outside the band); weight_sum: (R,) sum of weights; ok: (R,) bool, weight_sum >=
+    MIN_WEIGHT_SUM (rays with ok False get depth 0 and colour 0 and pass no gradient).
+    """
+
+    depth: torch.Tensor
+    color: torch.Tensor
+    weights: torch.Tensor
+    weight_sum: torch.Tensor
+    ok: torch.Tensor
+
+
+class SampleMap(Protocol):
+    """What ``field_at_samples`` needs from the voxel map (``neuv_slam.map.HashMV`` provides it)."""
+
+    def voxel_vertex_ids(self, level: torch.Tensor, voxel_id: torch.Tensor) -> torch.Tensor: ...
+
+    def local_coords(
+        self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
+    ) -> torch.Tensor: ...
+
+
+class FieldQuery(Protocol):
+    """What ``field_at_samples`` needs from the field (``neuv_slam.field.VoxelField`` provides it)."""
+
+    def query(
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+def field_at_samples(
+    hmv: SampleMap, field: FieldQuery, samples: RaySamples
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """SDF and colour of the field at the valid samples, in the samples' padded layout.
+
+    Returns sdf (R', S) metres and rgb (R', S, 3), 0 on padding; differentiable to the field's parameters
+    and, through ``samples.points``, to the rays.
+    """
+    v = samples.valid
+    level, vid = samples.level[v], samples.voxel_id[v]
+    ids = hmv.voxel_vertex_ids(level, vid)
+    uvw = hmv.local_coords(samples.points[v], level, vid)
+    s, c = field.query(ids, uvw)
+    sdf = s.new_zeros(v.shape).index_put((v,), s)
+    rgb = c.new_zeros((*v.shape, 3)).index_put((v,), c)
+    return sdf, rgb
+
+
+def sdf_weights(sdf: torch.Tensor, truncation: float) -> torch.Tensor:
+    """o = sigmoid(s / st) * sigmoid(-s / st). sdf: (...) metres; truncation: st metres. Returns (...)."""
+    x = sdf / truncation
+    return torch.sigmoid(x) * torch.sigmoid(-x)
+
+
+def first_crossing(
+    sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth of the first + to - sign change of each ray, linearly interpolated between its two samples.
+
+    sdf, t: (R, S) metres; valid: (R, S) bool, valid samples packed first (docs/conventions.md, section 4).
+    Returns (t_cross (R,) metres along the ray, 0 where none; found (R,) bool). Not differentiable.
+    """
+    with torch.no_grad():
+        s = sdf.detach()
+        change = valid[:, 1:] & valid[:, :-1] & (s[:, :-1] > 0) & (s[:, 1:] <= 0)
+        found = change.any(dim=1)
+        i = torch.argmax(change.to(torch.int8), dim=1, keepdim=True)
+        s0, s1 = torch.gather(s, 1, i), torch.gather(s, 1, i + 1)
+        t0, t1 = torch.gather(t, 1, i), torch.gather(t, 1, i + 1)
+        t_cross = (t0 + (t1 - t0) * s0 / (s0 - s1).clamp_min(1e-30))[:, 0]
+        return torch.where(found, t_cross, torch.zeros_like(t_cross)), found
+
+
+def _band_coverage(
+    sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor, delta: torch.Tensor | None, band: float
+) -> torch.Tensor:
+    """Fraction (R, S) of each sample's cell inside [t_cross - band, t_cross + band]; 1 without a crossing."""
+    t_cross, found = first_crossing(sdf, t, valid)
+    lo, hi = (t_cross - band)[:, None], (t_cross + band)[:, None]
+    if delta is None:
+        inside = ((t >= lo) & (t <= hi)).to(t.dtype)
+    else:
+        half = 0.5 * delta.detach()
+        overlap = torch.minimum(t + half, hi) - torch.maximum(t - half, lo)
+        inside = (overlap / (2 * half).clamp_min(1e-30)).clamp(0.0, 1.0)
+    return torch.where(found[:, None], inside, torch.ones_like(inside))
+
+
+def _check(sdf: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, valid: torch.Tensor) -> None:
+    if sdf.dim() != 2:
+        raise ValueError(f"render_rays: sdf must be (R, S), got {tuple(sdf.shape)}")
+    r, s = sdf.shape
+    if t.shape != (r, s) or valid.shape != (r, s) or rgb.shape != (r, s, 3):
+        raise ValueError(
+            f"render_rays: expected t, valid ({r}, {s}) and rgb ({r}, {s}, 3), got "
+            f"{tuple(t.shape)}, {tuple(valid.shape)} and {tuple(rgb.shape)}"
+        )
+    if valid.dtype != torch.bool:
+        raise ValueError(f"render_rays: valid must be bool, got {valid.dtype}")
+
+
+def render_rays(
+    sdf: torch.Tensor,
+    rgb: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    truncation: float,
+    delta: torch.Tensor | None = None,
+    surface_band: float | None = None,
+) -> RenderOut:
+    """Depth and colour of rays from their samples.
+
+    sdf: (R, S) metres; rgb: (R, S, 3) colours in [0, 1]; t: (R, S) metres along the unit ray; valid: (R, S)
+    bool (padding False, values there are ignored even if NaN); truncation: st in metres (> 0);
+    delta: (R, S) metres of ray per sample (quadrature weights, see the module docstring) or None for the
+    paper's unweighted sums; surface_band: metres along the ray around the first surface (see the module docstring), None = all
+    samples. Returns RenderOut; gradients flow to sdf and rgb (t is a constant of the sampling).
+    """
+    _check(sdf, rgb, t, valid)
+    if not truncation > 0:
+        raise ValueError(f"render_rays: truncation must be > 0 metres, got {truncation}")
+    if surface_band is not None and not surface_band > 0:
+        raise ValueError(
+            f"render_rays: surface_band must be > 0 metres or None, got {surface_band}"
+        )
+    if delta is not None and delta.shape != sdf.shape:
+        raise ValueError(f"render_rays: delta must be {tuple(sdf.shape)}, got {tuple(delta.shape)}")
+    sdf = torch.where(valid, sdf, torch.zeros_like(sdf))
+    rgb = torch.where(valid[..., None], rgb, torch.zeros_like(rgb))
+    t = torch.where(valid, t, torch.zeros_like(t))
+    quad = torch.ones_like(t) if delta is None else torch.where(valid, delta, torch.zeros_like(t))
+    if surface_band is not None:
+        quad = quad * _band_coverage(sdf, t, valid, delta, surface_band)
+    weights = torch.where(valid, sdf_weights(sdf, truncation) * quad, torch.zeros_like(sdf))
+    weight_sum = weights.sum(dim=1)
+    ok = weight_sum >= MIN_WEIGHT_SUM
+    denom = weight_sum.clamp_min(MIN_WEIGHT_SUM)
+    depth = torch.where(ok, (weights * t).sum(dim=1) / denom, torch.zeros_like(denom))
+    color = (weights[..., None] * rgb).sum(dim=1) / denom[:, None]
+    color = torch.where(ok[:, None], color, torch.zeros_like(color))
+    return RenderOut(depth, color, weights, weight_sum, ok)

@@ -1,0 +1,200 @@
+"""Command line: `python -m neuv_slam.run CONFIG [--output DIR] [--set KEY=VALUE ...] [--preset NAME]`.
+
+Everything about the input is checked before the run folder is created (config, dataset, frame 0,
+device), so a bad input leaves nothing behind. The run folder gets the resolved `config.yaml` (with the
+git commit) at the start and `done.json` only when the run finished: a folder without `done.json` is
+not a finished run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from neuv_slam.config import Config, ConfigError, load_config, save_config
+from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
+from neuv_slam.slam.pipeline import Interrupted, run_slam
+
+__all__ = ["COMPLETION_MARKER", "build_parser", "main", "run_slam"]
+
+COMPLETION_MARKER = "done.json"
+CONFIG_FILE = "config.yaml"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m neuv_slam.run",
+        description="Run NeuV-SLAM on an RGB-D sequence described by a YAML config.",
+        epilog="Example: python -m neuv_slam.run configs/tum/fr1_xyz.yaml "
+        "--set data.root=data/TUM/rgbd_dataset_freiburg1_xyz --set data.max_frames=100",
+    )
+    parser.add_argument(
+        "config",
+        nargs="?",
+        help="YAML config file (e.g. configs/demo.yaml); optional with --resume, "
+        "which then uses RUN_DIR/config.yaml",
+    )
+    parser.add_argument(
+        "--output",
+        metavar="DIR",
+        help="run folder (default: output.dir, else outputs/<name>/<YYYYmmdd-HHMMSS>/); "
+        "must not already hold a run",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, dotted key, typed by the schema (repeatable), "
+        "e.g. --set mapping.iters=20 --set data.root=PATH --set device=cuda",
+    )
+    parser.add_argument(
+        "--preset",
+        metavar="NAME",
+        help="merge configs/presets/NAME.yaml over the config before the --set overrides "
+        "(e.g. fast)",
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        help="continue an unfinished run in RUN_DIR, with its saved config (plus any --set)",
+    )
+    return parser
+
+
+def _open_log(path: Path) -> logging.Handler:
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logger = logging.getLogger("neuv_slam")
+    logger.setLevel(logging.INFO)
+    logger.addHandler(handler)
+    return handler
+
+
+def _close_log(handler: logging.Handler) -> None:
+    logging.getLogger("neuv_slam").removeHandler(handler)
+    handler.close()
+
+
+def _git_commit() -> str:
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=repo,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("-dirty" if dirty else "")
+
+
+def _check_device(cfg: Config) -> None:
+    for key, dev in [
+        ("device", cfg.device),
+        ("tracking.device", cfg.tracking.device),
+        ("mapping.device", cfg.mapping.device),
+    ]:
+        if dev is None or not dev.startswith("cuda"):
+            continue
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{key}={dev} but torch.cuda.is_available() is False")
+        index = int(dev.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ConfigError(f"{key}={dev} but only {torch.cuda.device_count()} CUDA device(s)")
+
+
+def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
+    """Load and check every input; raises ConfigError/DatasetError before anything is written."""
+    if args.resume:
+        out_dir = Path(args.resume)
+        config_path = Path(args.config) if args.config else out_dir / CONFIG_FILE
+        if not (out_dir / CONFIG_FILE).is_file():
+            raise ConfigError(f"--resume {out_dir}: no {CONFIG_FILE} there (not a run folder)")
+        if (out_dir / COMPLETION_MARKER).is_file():
+            raise ConfigError(
+                f"--resume {out_dir}: that run already finished ({COMPLETION_MARKER})"
+            )
+    elif args.config:
+        config_path = Path(args.config)
+    else:
+        raise ConfigError("give a CONFIG file (or --resume RUN_DIR)")
+    cfg = load_config(config_path, args.overrides, args.preset)
+    _check_device(cfg)
+    if args.resume:
+        out_dir = Path(args.resume)
+    elif args.output or cfg.output.dir:
+        out_dir = Path(args.output or cfg.output.dir)
+        if out_dir.exists() and any(out_dir.iterdir()):
+            raise ConfigError(
+                f"output folder {out_dir} is not empty; choose another or use --resume"
+            )
+    else:
+        out_dir = Path("outputs") / cfg.name / time.strftime("%Y%m%d-%H%M%S")
+    cfg.output.dir = str(out_dir)
+    dataset = make_dataset(cfg.data)
+    if len(dataset) == 0:
+        raise DatasetError(f"{cfg.data.dataset} at {cfg.data.root!r}: no frames after slicing")
+    dataset[0]  # a first frame that loads is part of a valid input
+    return cfg, dataset, out_dir
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code (0 ok, 2 bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    try:
+        cfg, dataset, out_dir = _prepare(args)
+    except (ConfigError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not args.resume:
+        info = {
+            "git_commit": _git_commit(),
+            "command": " ".join(["python -m neuv_slam.run", *argv]),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        save_config(cfg, out_dir / CONFIG_FILE, extra=info)
+    print(f"{cfg.name}: {len(dataset)} frames of {dataset.name} {dataset.sequence} -> {out_dir}")
+    log_handler = _open_log(out_dir / "log.txt")
+    start = time.perf_counter()
+    try:
+        summary = run_slam(cfg, dataset, out_dir, resume=bool(args.resume))
+    except (ConfigError, DatasetError) as e:  # e.g. an image missing mid-sequence
+        print(f"error: {e} (run folder {out_dir} left unfinished)", file=sys.stderr)
+        return 2
+    except Interrupted as e:
+        print(f"interrupted: {e}", file=sys.stderr)
+        return 130
+    except RuntimeError as e:  # e.g. a failed tracker/mapper process
+        print(f"error: {e}\n(run folder {out_dir} left unfinished)", file=sys.stderr)
+        return 1
+    finally:
+        _close_log(log_handler)
+    done = {
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "elapsed_s": time.perf_counter() - start,
+    }
+    (out_dir / COMPLETION_MARKER).write_text(
+        json.dumps({**done, **summary}, indent=2, default=float) + "\n"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""Mapping: grow hashMV from tracked frames and optimise the field over a window of keyframes."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from neuv_slam.config import LossConfig, MapConfig, MappingConfig
+from neuv_slam.datasets.frame import Intrinsics
+from neuv_slam.geometry import pixel_rays, se3_exp
+from neuv_slam.slam.neural_map import NeuralMap
+from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
+
+__all__ = ["Keyframe", "Mapper", "concat_rays"]
+
+
+@dataclass
+class Keyframe:
+    """A keyframe keeps a random subset of its valid pixels (as Co-SLAM), not the whole image.
+
+    u, v: (P,) int64 pixel column/row; rgb: (P, 3); depth: (P,) z-depth metres; c2w: (4, 4), refined
+    by mapping unless it is the first keyframe (which anchors the map's frame).
+    """
+
+    index: int
+    c2w: torch.Tensor
+    u: torch.Tensor
+    v: torch.Tensor
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    intrinsics: Intrinsics
+
+    def rays(self, pick: torch.Tensor, c2w: torch.Tensor) -> RayBatch:
+        k = self.intrinsics
+        u, v = self.u[pick], self.v[pick]
+        o, d, z = pixel_rays(u, v, k.fx, k.fy, k.cx, k.cy, c2w)
+        return RayBatch(o, d, self.depth[pick] / z, z, self.rgb[pick])
+
+    def to_state(self) -> dict:
+        return {
+            "index": self.index,
+            "c2w": self.c2w,
+            "u": self.u,
+            "v": self.v,
+            "rgb": self.rgb,
+            "depth": self.depth,
+            "intrinsics": self.intrinsics,
+        }
+
+
+def concat_rays(batches: list[RayBatch]) -> RayBatch:
+    return RayBatch(
+        *(torch.cat([getattr(b, f) for b in batches]) for f in RayBatch.__dataclass_fields__)
+    )
+
+
+class Mapper:
+    """Owns the field optimiser and the keyframe set.
+
+    Keyframe policy. ``interval``: every ``keyframe_interval`` mapped frames. ``overlap`` (default): a
+    frame becomes a keyframe when less than ``keyframe_overlap`` of its observed points lay inside the
+    map before it was integrated (it saw new space), or ``keyframe_interval`` frames have passed (so
+    revisited areas are still refreshed). The window of each mapping step is the current frame, the
+    latest keyframe and ``window - 1`` keyframes drawn at random (Vox-Fusion's choice), which keeps old
+    areas from being forgotten.
+    """
+
+    def __init__(
+        self,
+        nmap: NeuralMap,
+        cfg: MappingConfig,
+        map_cfg: MapConfig,
+        loss: LossConfig,
+        seed: int,
+    ) -> None:
+        self.nmap = nmap
+        self.cfg = cfg
+        self.map_cfg = map_cfg
+        self.loss_cfg = loss
+        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.keyframes: list[Keyframe] = []
+        self.frames_since_kf = 0
+        self.iter_ms: list[float] = []
+        self.optimizer = self._make_optimizer()
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        f = self.nmap.field
+        return torch.optim.Adam(
+            [
+                {"params": [f.sdf_raw, f.feat], "lr": self.cfg.lr_field},
+                {"params": list(f.decoder.parameters()), "lr": self.cfg.lr_decoder},
+            ]
+        )
+
+    def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
+        h, w = frame.depth.shape
+        n = max(1, int(self.cfg.keyframe_pixel_fraction * h * w))
+        u, v = sample_pixels(frame.valid, n, 0, self.gen)
+        return Keyframe(
+            frame.index,
+            c2w.detach().clone(),
+            u,
+            v,
+            frame.rgb[v, u],
+            frame.depth[v, u],
+            frame.intrinsics,
+        )
+
+    def _window(self) -> list[int]:
+        n = len(self.keyframes)
+        if n == 0:
+            return []
+        others = torch.randperm(max(n - 1, 1), generator=self.gen)[: self.cfg.window - 1].tolist()
+        return sorted({n - 1, *[i for i in others if i < n - 1]})
+
+    def step(self, frame: FrameData, c2w: torch.Tensor) -> torch.Tensor:
+        """Integrate a tracked frame and run one mapping step. Returns its (refined) pose (4, 4)."""
+        first = not self.keyframes
+        c2w = c2w.detach().to(self.nmap.device, torch.float32)
+        coverage = 0.0 if first else self.nmap.coverage(frame, c2w, self.map_cfg.point_stride)
+        self.nmap.integrate(frame, c2w, self.map_cfg.point_stride, self.optimizer)
+        window = self._window()
+        refine = self.cfg.refine_poses and not first
+        xi_cur = torch.zeros(6, device=c2w.device, requires_grad=refine)
+        xis = {i: torch.zeros(6, device=c2w.device, requires_grad=True) for i in window if i > 0}
+        pose_params = ([xi_cur] if refine else []) + (list(xis.values()) if refine else [])
+        pose_opt = torch.optim.Adam(pose_params, lr=self.cfg.lr_pose) if pose_params else None
+
+        iters = self.cfg.first_iters if first else self.cfg.iters
+        n_frames = 1 + len(window)
+        per = max(1, self.cfg.rays // n_frames)
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            u, v = sample_pixels(frame.valid, self.cfg.rays - per * len(window), 0, self.gen)
+            batches = [make_rays(frame, u, v, se3_exp(xi_cur) @ c2w)]
+            for i in window:
+                kf = self.keyframes[i]
+                pose = se3_exp(xis[i]) @ kf.c2w if (refine and i in xis) else kf.c2w
+                pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(c2w.device)
+                batches.append(kf.rays(pick, pose))
+            loss, _, _ = self.nmap.ray_loss(concat_rays(batches), self.loss_cfg, jitter=self.gen)
+            self.optimizer.zero_grad(set_to_none=True)
+            if pose_opt is not None:
+                pose_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            if pose_opt is not None:
+                pose_opt.step()
+            self.iter_ms.append((time.perf_counter() - t0) * 1000)
+
+        with torch.no_grad():
+            for i, xi in xis.items():
+                if refine:
+                    self.keyframes[i].c2w = se3_exp(xi) @ self.keyframes[i].c2w
+            c2w = se3_exp(xi_cur.detach()) @ c2w
+        self.frames_since_kf += 1
+        if first or self._is_keyframe(coverage):
+            self.keyframes.append(self._new_keyframe(frame, c2w))
+            self.frames_since_kf = 0
+        return c2w
+
+    def _is_keyframe(self, coverage: float) -> bool:
+        if self.frames_since_kf >= self.cfg.keyframe_interval:
+            return True
+        return self.cfg.keyframe_policy == "overlap" and coverage < self.cfg.keyframe_overlap
+
+    def keyframe_poses(self) -> dict[int, torch.Tensor]:
+        return {kf.index: kf.c2w for kf in self.keyframes}
+
+    def state_dict(self) -> dict:
+        return {
+            "keyframes": [kf.to_state() for kf in self.keyframes],
+            "frames_since_kf": self.frames_since_kf,
+            "optimizer": self.optimizer.state_dict(),
+            "gen": self.gen.get_state(),
+            "iter_ms": list(self.iter_ms),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.keyframes = [Keyframe(**kf) for kf in state["keyframes"]]
+        self.frames_since_kf = state["frames_since_kf"]
+        self.optimizer = self._make_optimizer()
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.gen.set_state(state["gen"])
+        self.iter_ms = list(state["iter_ms"])

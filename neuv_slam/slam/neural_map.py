@@ -1,0 +1,234 @@
+"""The NeuV-SLAM scene model: the hashMV structure plus the VDF field, rendered along rays.
+
+This is the state the tracker (frozen) and the mapper (optimised) share. It owns no optimiser and
+reads no config beyond the sections handed to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from neuv_slam.config import Config, LossConfig, RenderConfig
+from neuv_slam.field.vdf import VoxelField, sdf_from_depth
+from neuv_slam.geometry import pixel_rays
+from neuv_slam.map.allocation import frame_points
+from neuv_slam.map.hashmv import AllocResult, HashMV
+from neuv_slam.render.losses import LossWeights, total_loss
+from neuv_slam.render.sampling import RaySamples, sample_rays
+from neuv_slam.render.volume import RenderOut, render_rays
+from neuv_slam.slam.rays import FrameData, RayBatch
+
+__all__ = ["NeuralMap", "RayRender"]
+
+
+@dataclass
+class RayRender:
+    """What one render of a ray batch gives: the compositing result, the samples and their SDF.
+
+    kept: (R',) indices of the input rays that hit the map; sdf: (R', S) metres (0 on padding).
+    """
+
+    out: RenderOut
+    samples: RaySamples
+    sdf: torch.Tensor
+    kept: torch.Tensor
+
+
+class NeuralMap:
+    """hashMV + VDF, with the render settings they are rendered with."""
+
+    def __init__(self, hmv: HashMV, field: VoxelField, render: RenderConfig, sdf_init: str) -> None:
+        self.hmv = hmv
+        self.field = field
+        self.render_cfg = render
+        self.sdf_init = sdf_init
+
+    @classmethod
+    def build(cls, cfg: Config, device: torch.device | str) -> NeuralMap:
+        hmv = HashMV(
+            voxel_size=cfg.map.voxel_size,
+            multires=cfg.map.multires,
+            device=device,
+            initial_capacity=cfg.map.initial_capacity,
+        )
+        field = VoxelField(
+            feature_dim=cfg.field.feature_dim,
+            hidden=cfg.field.decoder_hidden,
+            layers=cfg.field.decoder_layers,
+            activation=cfg.field.sdf_activation,
+            initial_capacity=cfg.map.initial_capacity,
+            device=device,
+        )
+        return cls(hmv, field, cfg.render, cfg.field.sdf_init)
+
+    @property
+    def device(self) -> torch.device:
+        return self.field.sdf_raw.device
+
+    # -- growth -------------------------------------------------------------------------------------
+
+    def integrate(
+        self,
+        frame: FrameData,
+        c2w: torch.Tensor,
+        point_stride: int,
+        optimizer: torch.optim.Optimizer | None = None,
+    ) -> AllocResult:
+        """Allocate voxels for the frame's observed points (edge points first) and initialise new vertices.
+
+        c2w: (4, 4) the frame's (tracked) pose. The optimizer, if given, follows parameter growth.
+        """
+        k = frame.intrinsics
+        c2w = c2w.detach()
+        points, is_edge = frame_points(
+            frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w, point_stride
+        )
+        res = self.hmv.allocate(points, is_edge)
+        self.field.ensure_capacity(self.hmv.num_vertices, optimizer)
+        if self.sdf_init == "depth" and res.new_vertices.numel() > 0:
+            xyz = self.hmv.vertex_positions(res.new_vertices)
+            s = sdf_from_depth(
+                xyz, frame.depth, k.fx, k.fy, k.cx, k.cy, c2w, self.render_cfg.truncation
+            )
+            self.field.set_sdf(res.new_vertices, s)
+        return res
+
+    def coverage(self, frame: FrameData, c2w: torch.Tensor, point_stride: int) -> float:
+        """Fraction of the frame's observed points already inside allocated voxels."""
+        k = frame.intrinsics
+        points, _ = frame_points(
+            frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w.detach(), point_stride
+        )
+        if points.shape[0] == 0:
+            return 0.0
+        level, _ = self.hmv.locate(points)
+        return float((level >= 0).float().mean())
+
+    # -- rendering ----------------------------------------------------------------------------------
+
+    def render(
+        self,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        far: torch.Tensor,
+        jitter: torch.Generator | None = None,
+    ) -> RayRender:
+        """Render rays: rays_o, rays_d (R, 3) world, unit; far: (R,) metres along the ray.
+
+        Sample positions are recomputed from rays_o + t * rays_d so that gradients reach the pose.
+        """
+        cfg = self.render_cfg
+        near = torch.zeros_like(far)
+        with torch.no_grad():
+            samples = sample_rays(
+                self.hmv,
+                rays_o.detach(),
+                rays_d.detach(),
+                near,
+                far,
+                step_size=cfg.step_size,
+                max_samples=cfg.max_samples,
+                jitter=jitter,
+            )
+        kept = samples.ray_index
+        valid = samples.valid
+        t = samples.t
+        o = rays_o[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
+        d = rays_d[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
+        points = o + t[valid][:, None] * d
+        level = samples.level[valid]
+        vid = samples.voxel_id[valid]
+        ids = self.hmv.voxel_vertex_ids(level, vid)
+        uvw = self.hmv.local_coords(points, level, vid)
+        s, c = self.field.query(ids, uvw)
+        sdf = t.new_zeros(t.shape).index_put((valid,), s)
+        rgb = t.new_zeros(*t.shape, 3).index_put((valid,), c)
+        out = render_rays(sdf, rgb, t, valid, cfg.truncation)
+        return RayRender(out, samples, sdf, kept)
+
+    def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:
+        """Far bound of rays with observed distance t_gt (R,): just past the truncation band behind it."""
+        return t_gt + 2.0 * self.render_cfg.truncation
+
+    def ray_loss(
+        self,
+        rays: RayBatch,
+        loss_cfg: LossConfig,
+        jitter: torch.Generator | None = None,
+        outlier_factor: float = 0.0,
+    ) -> tuple[torch.Tensor, dict, RayRender]:
+        """The rendering loss of a ray batch (all rays must have valid observed depth).
+
+        outlier_factor > 0 drops rays whose depth residual exceeds that many times the median
+        residual of the batch (occlusions, moving objects and depth noise would otherwise dominate).
+        Returns the scalar loss, its parts and the render. Rays that hit no voxel do not contribute.
+        """
+        rr = self.render(rays.rays_o, rays.rays_d, self.train_far(rays.t_gt), jitter)
+        k = rr.kept
+        t_gt = rays.t_gt[k]
+        mask = torch.ones_like(t_gt, dtype=torch.bool)
+        if outlier_factor > 0 and k.numel() > 0:
+            resid = (rr.out.depth.detach() - t_gt).abs()
+            mask = resid <= outlier_factor * resid.median().clamp_min(1e-3)
+        loss, parts = total_loss(
+            rr.out,
+            rr.sdf,
+            rr.samples.t,
+            rr.samples.valid,
+            rays.rgb_gt[k],
+            t_gt,
+            self.render_cfg.truncation,
+            LossWeights(loss_cfg.rgb, loss_cfg.depth, loss_cfg.sdf, loss_cfg.free_space),
+            mask=mask,
+        )
+        return loss, parts, rr
+
+    @torch.no_grad()
+    def render_image(
+        self,
+        c2w: torch.Tensor,
+        intrinsics,
+        chunk: int = 8192,
+        max_depth: float | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Render a full view: c2w (4, 4). Returns rgb (H, W, 3) in [0, 1] and z-depth (H, W) metres
+        (0 where the ray hit no voxel)."""
+        k = intrinsics
+        far_value = self.render_cfg.max_depth if max_depth is None else max_depth
+        c2w = c2w.to(self.device, torch.float32)
+        v, u = torch.meshgrid(
+            torch.arange(k.height, device=self.device),
+            torch.arange(k.width, device=self.device),
+            indexing="ij",
+        )
+        u, v = u.reshape(-1), v.reshape(-1)
+        rgb = torch.zeros(u.numel(), 3, device=self.device)
+        depth = torch.zeros(u.numel(), device=self.device)
+        for s in range(0, u.numel(), chunk):
+            o, d, z = pixel_rays(u[s : s + chunk], v[s : s + chunk], k.fx, k.fy, k.cx, k.cy, c2w)
+            far = torch.full((o.shape[0],), far_value, device=self.device)
+            rr = self.render(o, d, far)
+            idx = rr.kept + s
+            hit = rr.out.weight_sum > 1e-6
+            rgb[idx[hit]] = rr.out.color[hit]
+            depth[idx[hit]] = rr.out.depth[hit] * z[rr.kept[hit]]
+        return rgb.reshape(k.height, k.width, 3), depth.reshape(k.height, k.width)
+
+    # -- persistence --------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        return {"hmv": self.hmv.state_dict(), "field": self.field.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.hmv = HashMV.from_state_dict(state["hmv"], device=self.device)
+        self.field.load_state_dict(state["field"])
+
+    def memory_stats(self) -> dict:
+        decoder_bytes = sum(p.numel() * p.element_size() for p in self.field.decoder.parameters())
+        n = self.hmv.num_vertices
+        emb_bytes = n * (self.field.sdf_raw.shape[1] + self.field.feat.shape[1]) * 4
+        stats = dict(self.hmv.memory_stats())
+        stats.update(embedding_mb=emb_bytes / 2**20, decoder_mb=decoder_bytes / 2**20)
+        return stats

@@ -1,0 +1,200 @@
+"""Run a whole sequence: sequential (one process, deterministic) or two processes; write the run folder.
+
+Interruption: Ctrl-C (SIGINT) finishes the frame in progress, then writes the outputs so far and a
+checkpoint, and raises `Interrupted`; `--resume RUN_DIR` loads that checkpoint and continues. In
+sequential mode a resumed run ends in the same state as an uninterrupted one (all RNG and optimiser
+state is in the checkpoint).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from neuv_slam.config import Config
+from neuv_slam.datasets.base import RGBDDataset
+from neuv_slam.eval.image_metrics import psnr
+from neuv_slam.slam.outputs import (
+    memory_metrics,
+    merge_metrics,
+    plot_trajectory,
+    save_render_plot,
+    trajectory_metrics,
+    write_mesh,
+    write_trajectories,
+)
+from neuv_slam.slam.system import SlamSystem, Trajectory
+
+__all__ = ["CHECKPOINT", "Interrupted", "run_slam", "write_run_outputs"]
+
+CHECKPOINT = "checkpoint.pt"
+log = logging.getLogger("neuv_slam")
+
+
+class Interrupted(RuntimeError):
+    """The run was stopped by SIGINT after writing its partial outputs and checkpoint."""
+
+
+class _StopFlag:
+    """SIGINT sets a flag checked between frames instead of raising in the middle of an update."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self._old = None
+
+    def __enter__(self) -> _StopFlag:
+        def handler(signum, frame):
+            if self.set:  # a second Ctrl-C aborts at once
+                raise KeyboardInterrupt
+            self.set = True
+            log.warning("SIGINT: stopping after this frame, then writing outputs and a checkpoint")
+
+        self._old = signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._old)
+
+
+def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Config, out_dir: Path):
+    """Rendered-vs-input pictures for a few processed frames, at most 320 px wide."""
+    n = len(traj.indices)
+    if n == 0 or cfg.output.render_frames <= 0:
+        return {}
+    picks = np.unique(np.linspace(0, n - 1, cfg.output.render_frames).round().astype(int))
+    psnrs = {}
+    for p in picks:
+        frame = dataset[int(p)] if traj.indices[p] == dataset[int(p)].index else None
+        if frame is None:
+            continue
+        k = frame.intrinsics
+        factor = max(1, int(np.ceil(k.width / 320)))
+        while k.width % factor or k.height % factor:
+            factor += 1
+        ks = k.downscaled(factor)
+        rgb, depth = system_nmap.render_image(torch.as_tensor(traj.c2w[p]), ks)
+        ref_rgb = frame.rgb[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]
+        ref_d = frame.depth[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]
+        save_render_plot(
+            out_dir / "plots" / f"render_{frame.index:06d}.png",
+            rgb.cpu().numpy(),
+            depth.cpu().numpy(),
+            ref_rgb,
+            ref_d,
+        )
+        psnrs[frame.index] = float(psnr(rgb.cpu(), torch.as_tensor(ref_rgb)))
+    return psnrs
+
+
+def write_run_outputs(
+    system: SlamSystem,
+    dataset: RGBDDataset,
+    cfg: Config,
+    out_dir: Path,
+    wall_s: float,
+    complete: bool,
+) -> dict:
+    """Everything of the run-folder contract; metrics.json gets "complete": true only when finished."""
+    write_trajectories(out_dir, system.traj)
+    plot_trajectory(out_dir / "plots" / "trajectory.png", system.traj)
+    if cfg.output.save_checkpoint or not complete:
+        torch.save(system.state_dict(), out_dir / CHECKPOINT)
+    mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
+    n = len(system.traj.indices)
+    metrics: dict = {
+        "frames": n,
+        "timing": {
+            "tracking_ms_per_iter": float(np.mean(system.tracking_ms))
+            if system.tracking_ms
+            else None,
+            "mapping_ms_per_iter": float(np.mean(system.mapper.iter_ms))
+            if system.mapper.iter_ms
+            else None,
+            "wall_s": wall_s,
+            "fps": n / wall_s if wall_s > 0 else None,
+            "protocol": "fps = processed frames / wall-clock seconds of the whole run "
+            "(loading, tracking, mapping; outputs excluded); per-iteration times are means of "
+            "perf_counter (CPU) around one optimiser iteration",
+        },
+        "memory": memory_metrics(system.nmap),
+        "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
+        "complete": False,
+    }
+    ate = trajectory_metrics(system.traj)
+    if ate is not None:
+        metrics["ate"] = ate
+    metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
+    gt_mesh = cfg.eval.gt_mesh or getattr(dataset, "mesh_path", None)
+    if gt_mesh:
+        metrics["reconstruction"] = _reconstruction(mesh, gt_mesh, system, dataset)
+    metrics["complete"] = complete
+    return merge_metrics(out_dir, metrics)
+
+
+def _reconstruction(mesh, gt_mesh_path, system: SlamSystem, dataset: RGBDDataset) -> dict:
+    import trimesh
+
+    from neuv_slam.eval.reconstruction import reconstruction_metrics
+
+    gt = trimesh.load(str(gt_mesh_path), force="mesh")
+    if len(mesh.faces) == 0:
+        return {"error": "empty reconstruction"}
+    return reconstruction_metrics(mesh, gt)
+
+
+def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = False) -> dict:
+    """Process the sequence into `out_dir` (see module docstring). Returns metrics.json's content."""
+    if cfg.slam.mode == "multiprocess":
+        from neuv_slam.slam.multiprocess import run_multiprocess
+
+        return run_multiprocess(cfg, dataset, out_dir, resume)
+    device = cfg.mapping.device or cfg.device
+    system = SlamSystem(cfg, device)
+    wall_before = 0.0
+    if resume:
+        state = torch.load(out_dir / CHECKPOINT, weights_only=False, map_location=device)
+        system.load_state_dict(state)
+        wall_before = float(state.get("wall_s", 0.0))
+    start = system.frames_done
+    t0 = time.perf_counter()
+    interrupted = False
+    bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
+    with _StopFlag() as stop:
+        for i in range(start, len(dataset)):
+            system.process(dataset[i])
+            log.info(
+                "frame %d: %d sparse / %d dense voxels, %d keyframes",
+                i,
+                system.nmap.hmv.num_sparse,
+                system.nmap.hmv.num_dense,
+                len(system.mapper.keyframes),
+            )
+            post = {"fps": f"{(i + 1 - start) / (time.perf_counter() - t0):.2f}"}
+            if i % 10 == 9:
+                a = trajectory_metrics(system.traj)
+                if a is not None:
+                    post["ate_cm"] = f"{a['rmse_cm']:.2f}"
+            bar.set_postfix(post)
+            bar.update(1)
+            if stop.set and i + 1 < len(dataset):
+                interrupted = True
+                break
+    bar.close()
+    wall_s = wall_before + time.perf_counter() - t0
+    complete = not interrupted
+    metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete)
+    if interrupted:
+        state = system.state_dict()
+        state["wall_s"] = wall_s
+        torch.save(state, out_dir / CHECKPOINT)
+        raise Interrupted(
+            f"stopped after {system.frames_done} of {len(dataset)} frames; "
+            f"continue with --resume {out_dir}"
+        )
+    return metrics

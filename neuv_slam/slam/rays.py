@@ -1,0 +1,100 @@
+"""Frames on the compute device and the rays the tracker and mapper draw from them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from neuv_slam.datasets.frame import Frame, Intrinsics
+from neuv_slam.geometry import pixel_rays
+from neuv_slam.map.allocation import edge_mask
+
+__all__ = ["FrameData", "RayBatch", "frame_to_device", "sample_pixels", "make_rays"]
+
+
+@dataclass
+class FrameData:
+    """A frame as tensors on one device.
+
+    rgb: (H, W, 3) float32 [0, 1]; depth: (H, W) float32 z-depth metres, 0 = invalid;
+    edge: (H, W) bool Canny edges of the RGB; c2w_gt: (4, 4) float32 or None.
+    """
+
+    index: int
+    timestamp: float
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    edge: torch.Tensor
+    c2w_gt: torch.Tensor | None
+    intrinsics: Intrinsics
+
+    @property
+    def valid(self) -> torch.Tensor:
+        return self.depth > 0
+
+
+@dataclass
+class RayBatch:
+    """Rays through sampled pixels.
+
+    rays_o, rays_d: (N, 3) world origin (metres) and unit direction; t_gt: (N,) observed distance
+    along the ray (metres, 0 = invalid); z_per_t: (N,) camera z per metre of ray; rgb_gt: (N, 3).
+    """
+
+    rays_o: torch.Tensor
+    rays_d: torch.Tensor
+    t_gt: torch.Tensor
+    z_per_t: torch.Tensor
+    rgb_gt: torch.Tensor
+
+
+def frame_to_device(
+    frame: Frame, device: torch.device | str, canny_low: float, canny_high: float
+) -> FrameData:
+    """Move a dataset frame to `device` and compute its Canny edge map (thresholds in 8-bit grey levels)."""
+    if not np.isfinite(frame.depth).all() or not np.isfinite(frame.rgb).all():
+        raise ValueError(f"frame {frame.index}: non-finite values in rgb or depth")
+    c2w = None
+    if frame.c2w_gt is not None:
+        c2w = torch.as_tensor(frame.c2w_gt, dtype=torch.float32, device=device)
+    return FrameData(
+        index=frame.index,
+        timestamp=frame.timestamp,
+        rgb=torch.as_tensor(frame.rgb, dtype=torch.float32, device=device),
+        depth=torch.as_tensor(frame.depth, dtype=torch.float32, device=device),
+        edge=torch.as_tensor(edge_mask(frame.rgb, canny_low, canny_high), device=device),
+        c2w_gt=c2w,
+        intrinsics=frame.intrinsics,
+    )
+
+
+def sample_pixels(
+    valid: torch.Tensor, n: int, border: int, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """n pixels drawn uniformly (with replacement) among valid pixels at least `border` px from the edge.
+
+    valid: (H, W) bool. Returns u (n,), v (n,) int64 column and row.
+    """
+    h, w = valid.shape
+    mask = valid.clone()
+    if border > 0:
+        mask[:border] = False
+        mask[h - border :] = False
+        mask[:, :border] = False
+        mask[:, w - border :] = False
+    idx = mask.reshape(-1).nonzero().squeeze(1)
+    if idx.numel() == 0:
+        raise ValueError("no pixel with valid depth to sample rays from")
+    pick = torch.randint(idx.numel(), (n,), generator=generator, device="cpu").to(idx.device)
+    flat = idx[pick]
+    return flat % w, flat // w
+
+
+def make_rays(frame: FrameData, u: torch.Tensor, v: torch.Tensor, c2w: torch.Tensor) -> RayBatch:
+    """Rays of `frame` through pixels (u, v) for the camera pose c2w (4, 4) (differentiable)."""
+    k = frame.intrinsics
+    rays_o, rays_d, z_per_t = pixel_rays(u, v, k.fx, k.fy, k.cx, k.cy, c2w)
+    t_gt = frame.depth[v, u] / z_per_t
+    return RayBatch(rays_o, rays_d, t_gt, z_per_t, frame.rgb[v, u])

@@ -1,0 +1,80 @@
+"""Tracking: the 6-DoF pose of a frame optimised against the frozen map and decoder."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from neuv_slam.config import LossConfig, TrackingConfig
+from neuv_slam.geometry import invert_pose, se3_exp
+from neuv_slam.slam.neural_map import NeuralMap
+from neuv_slam.slam.rays import FrameData, make_rays, sample_pixels
+
+__all__ = ["TrackResult", "Tracker", "predict_pose"]
+
+
+@dataclass
+class TrackResult:
+    c2w: torch.Tensor  # (4, 4) camera-to-world, the lowest-loss pose seen
+    loss: float  # its loss
+    iters: int  # iterations run (early stop may end before cfg.iters)
+    iter_ms: list[float] = field(default_factory=list)
+
+
+def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) -> torch.Tensor:
+    """Initial guess for the next frame from the last one or two poses (4, 4) c2w."""
+    if motion == "constant_velocity" and prev2 is not None:
+        return prev @ invert_pose(prev2) @ prev
+    return prev.clone()
+
+
+class Tracker:
+    """Adam on a left-multiplied se(3) update of the initial pose, map frozen.
+
+    Each iteration draws fresh rays among valid-depth pixels away from the border, drops rays whose
+    depth residual exceeds outlier_factor x the median residual (occlusions, moving objects and depth
+    noise otherwise pull the pose), and keeps the lowest-loss pose.
+    """
+
+    def __init__(self, cfg: TrackingConfig, loss: LossConfig, seed: int) -> None:
+        self.cfg = cfg
+        self.loss_cfg = loss
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def track(self, nmap: NeuralMap, frame: FrameData, c2w_init: torch.Tensor) -> TrackResult:
+        cfg = self.cfg
+        c2w0 = c2w_init.detach().to(nmap.device, torch.float32)
+        xi = torch.zeros(6, device=nmap.device, requires_grad=True)
+        opt = torch.optim.Adam([xi], lr=cfg.lr)
+        best_loss, best = float("inf"), c2w0.clone()
+        iter_ms: list[float] = []
+        it = 0
+        for p in nmap.field.parameters():
+            p.requires_grad_(False)
+        try:
+            for it in range(1, cfg.iters + 1):
+                t0 = time.perf_counter()
+                c2w = se3_exp(xi) @ c2w0
+                u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
+                rays = make_rays(frame, u, v, c2w)
+                loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
+                if rr.kept.numel() == 0:
+                    raise RuntimeError(f"frame {frame.index}: no ray hits the map while tracking")
+                value = float(loss)
+                if value < best_loss:
+                    best_loss, best = value, c2w.detach().clone()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                before = xi.detach().clone()
+                opt.step()
+                iter_ms.append((time.perf_counter() - t0) * 1000)
+                if (xi.detach() - before).abs().max() < cfg.early_stop:
+                    break
+        finally:
+            for p in nmap.field.parameters():
+                p.requires_grad_(True)
+        if not torch.isfinite(best).all():
+            raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
+        return TrackResult(best, best_loss, it, iter_ms)

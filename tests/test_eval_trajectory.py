@@ -1,0 +1,255 @@
+"""ATE / RPE against evo on real trajectories, closed-form cases, and trajectory file round trips."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from neuv_slam.eval.trajectory import (
+    ate,
+    read_matrices,
+    read_tum,
+    rpe,
+    umeyama_rigid,
+    write_matrices,
+    write_tum,
+)
+
+evo_metrics = pytest.importorskip("evo.core.metrics", reason="evo is a test dependency")
+from evo.core.trajectory import PosePath3D  # noqa: E402
+from evo.tools import file_interface  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+TUM_GT = DATA / "tum_fr1_xyz_first150" / "groundtruth.txt"
+REPLICA_GT = DATA / "replica_room0_first20" / "traj.txt"
+
+
+def _real_gt(name: str) -> np.ndarray:
+    path = TUM_GT if name == "tum" else REPLICA_GT
+    if not path.exists():
+        pytest.skip(f"real data not found at {path}")
+    return read_tum(path)[1] if name == "tum" else read_matrices(path)
+
+
+def _rigid(rotvec, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def _drifted(gt: np.ndarray, seed: int) -> np.ndarray:
+    """An estimate as a SLAM system makes it: a random-walk drift, then an arbitrary world frame."""
+    rng = np.random.default_rng(seed)
+    steps = rng.normal(size=(len(gt), 6)) * np.array([2e-3] * 3 + [2e-3] * 3)
+    walk = np.cumsum(steps, axis=0)
+    drift = np.stack([_rigid(w[3:], w[:3]) for w in walk])
+    world = _rigid([0.3, -0.2, 1.1], [1.0, -2.0, 0.5])
+    return world @ gt @ drift
+
+
+def _evo_ape(est, gt, align: bool) -> dict:
+    ref = PosePath3D(poses_se3=list(gt))
+    traj = PosePath3D(poses_se3=list(est))
+    if align:
+        traj.align(ref, correct_scale=False)
+    m = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    m.process_data((ref, traj))
+    return m.get_all_statistics()
+
+
+def _evo_rpe(est, gt, delta: int, relation) -> dict:
+    m = evo_metrics.RPE(relation, delta=delta, delta_unit=evo_metrics.Unit.frames, all_pairs=True)
+    m.process_data((PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))))
+    return m.get_all_statistics()
+
+
+def _assert_stats(ours: dict, theirs: dict, prefix: str, unit: str, factor: float) -> None:
+    for key in ("rmse", "mean", "median", "std", "min", "max"):
+        assert ours[f"{prefix}{key}_{unit}"] == pytest.approx(theirs[key] * factor, abs=1e-6), key
+
+
+@pytest.mark.parametrize("name", ["tum", "replica"])
+@pytest.mark.parametrize("align", ["rigid", "none"])
+def test_ate_matches_evo_on_real_trajectories(name, align):
+    gt = _real_gt(name)
+    est = _drifted(gt, seed=1)
+    ours = ate(est, gt, align=align)
+    _assert_stats(ours, _evo_ape(est, gt, align == "rigid"), "", "cm", 100.0)
+    assert ours["n_frames_used"] == len(gt) and ours["n_frames_skipped"] == 0
+    assert ours["rmse_cm"] > 0.1  # the drift is real, not a vacuous comparison
+
+
+@pytest.mark.parametrize("name", ["tum", "replica"])
+@pytest.mark.parametrize("delta", [1, 5])
+def test_rpe_matches_evo_on_real_trajectories(name, delta):
+    gt = _real_gt(name)
+    est = _drifted(gt, seed=2)
+    ours = rpe(est, gt, delta=delta)
+    PR = evo_metrics.PoseRelation
+    _assert_stats(ours, _evo_rpe(est, gt, delta, PR.translation_part), "trans_", "cm", 100.0)
+    _assert_stats(ours, _evo_rpe(est, gt, delta, PR.rotation_angle_deg), "rot_", "deg", 1.0)
+    assert ours["n_pairs_used"] == len(gt) - delta
+
+
+def test_ate_skips_non_finite_gt_like_evo_on_the_rest():
+    gt = _real_gt("tum")
+    est = _drifted(gt, seed=3)
+    holes = gt.copy()
+    missing = [0, 7, 8, 100, len(gt) - 1]
+    holes[missing[:3]] = np.nan
+    holes[missing[3:], 0, 3] = -np.inf  # ScanNet's marker: one bad entry is enough
+    keep = np.setdiff1d(np.arange(len(gt)), missing)
+    ours = ate(est, holes)
+    assert ours["n_frames_skipped"] == len(missing) and ours["n_frames_used"] == len(keep)
+    _assert_stats(ours, _evo_ape(est[keep], gt[keep], True), "", "cm", 100.0)
+    assert f"{len(keep)} of {len(gt)} frames used" in ours["protocol"]
+
+
+def test_rpe_skips_pairs_touching_missing_gt_against_slow_loop():
+    gt = _real_gt("replica")
+    est = _drifted(gt, seed=4)
+    gt = gt.copy()
+    gt[[3, 11]] = np.nan
+    delta = 2
+    trans, rot = [], []
+    for i in range(len(gt) - delta):  # slow twin: one pair at a time with a general inverse
+        Q, P = gt[i], est[i]
+        Qj, Pj = gt[i + delta], est[i + delta]
+        if not (np.isfinite(Q).all() and np.isfinite(Qj).all()):
+            continue
+        E = np.linalg.inv(np.linalg.inv(Q) @ Qj) @ np.linalg.inv(P) @ Pj
+        trans.append(np.linalg.norm(E[:3, 3]) * 100)
+        rot.append(np.degrees(Rotation.from_matrix(E[:3, :3]).magnitude()))
+    ours = rpe(est, gt, delta=delta)
+    assert ours["n_pairs_used"] == len(trans) == len(gt) - delta - 4
+    assert ours["n_pairs_skipped"] == 4
+    assert ours["trans_rmse_cm"] == pytest.approx(np.sqrt(np.mean(np.square(trans))), abs=1e-9)
+    assert ours["rot_mean_deg"] == pytest.approx(np.mean(rot), abs=1e-9)
+    assert ours["rot_max_deg"] == pytest.approx(np.max(rot), abs=1e-9)
+
+
+def test_ate_exact_on_a_constant_offset():
+    gt = _real_gt("replica")
+    est = gt.copy()
+    est[:, :3, 3] += [0.03, -0.04, 0.0]  # 5 cm everywhere
+    raw = ate(est, gt, align="none")
+    for key in ("rmse_cm", "mean_cm", "median_cm", "min_cm", "max_cm"):
+        assert raw[key] == pytest.approx(5.0, abs=1e-9)
+    assert raw["std_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert ate(est, gt, align="rigid")["rmse_cm"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_ate_invariant_to_a_rigid_transform_of_the_estimate():
+    gt = _real_gt("tum")
+    est = _drifted(gt, seed=5)
+    moved = _rigid([-1.0, 0.5, 2.5], [10.0, -3.0, 7.0]) @ est
+    a, b = ate(est, gt), ate(moved, gt)
+    for key in ("rmse_cm", "mean_cm", "median_cm", "std_cm", "max_cm"):
+        assert a[key] == pytest.approx(b[key], abs=1e-8)
+    assert rpe(est, gt, 3)["trans_rmse_cm"] == pytest.approx(rpe(moved, gt, 3)["trans_rmse_cm"])
+
+
+def test_ate_on_a_straight_line_trajectory():
+    # A camera sliding along x (like the built-in scene): the alignment's rotation about the line
+    # is free, but the errors are not. Noise along the line leaves its centred RMS after alignment.
+    gt = np.tile(np.eye(4), (30, 1, 1))
+    gt[:, 0, 3] = 0.05 * np.arange(30)
+    noise = np.random.default_rng(7).normal(scale=0.01, size=30)
+    est = _rigid([0.2, 0.4, -0.3], [1.0, 2.0, 3.0]) @ gt
+    assert ate(est, gt)["rmse_cm"] == pytest.approx(0.0, abs=1e-9)
+    est = gt.copy()
+    est[:, 0, 3] += noise
+    out = ate(_rigid([0.2, 0.4, -0.3], [1.0, 2.0, 3.0]) @ est, gt)
+    assert out["rmse_cm"] == pytest.approx(100 * np.std(noise), rel=1e-9)
+    assert "collinear" in out["protocol"]
+    assert "collinear" not in ate(_drifted(_real_gt("replica"), 0), _real_gt("replica"))["protocol"]
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_umeyama_against_scipy_kabsch(mirror):
+    rng = np.random.default_rng(6)
+    src = rng.normal(size=(30, 3)) * [1.0, 0.5, 0.2]
+    T_true = _rigid([0.4, -1.2, 0.7], [0.5, 1.0, -2.0])
+    dst = src @ T_true[:3, :3].T + T_true[:3, 3] + rng.normal(size=src.shape) * 0.01
+    if mirror:  # the best orthogonal fit is a reflection: the fix must return a rotation anyway
+        dst = dst * [1, 1, -1]
+    T = umeyama_rigid(src, dst)
+    R_ref, _ = Rotation.align_vectors(dst - dst.mean(0), src - src.mean(0))
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    np.testing.assert_allclose(T[:3, :3], R_ref.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(T[:3, 3], dst.mean(0) - R_ref.as_matrix() @ src.mean(0), atol=1e-9)
+
+
+def test_bad_inputs_raise():
+    gt = _real_gt("replica")
+    with pytest.raises(ValueError, match="pair frame by frame"):
+        ate(gt[:5], gt)
+    est = gt.copy()
+    est[4, 1, 1] = np.nan
+    with pytest.raises(ValueError, match=r"est: non-finite pose at frame\(s\) \[4\]"):
+        ate(est, gt)
+    with pytest.raises(ValueError, match="needs at least 3"):
+        ate(gt, np.full_like(gt, np.nan))
+    with pytest.raises(ValueError, match="align must be"):
+        ate(gt, gt, align="sim3")
+    with pytest.raises(ValueError, match="delta"):
+        rpe(gt, gt, delta=0)
+
+
+def test_read_tum_matches_evo_and_round_trips(tmp_path):
+    if not TUM_GT.exists():
+        pytest.skip(f"real data not found at {TUM_GT}")
+    stamps, c2w = read_tum(TUM_GT)
+    ref = file_interface.read_tum_trajectory_file(str(TUM_GT))
+    np.testing.assert_array_equal(stamps, ref.timestamps)
+    np.testing.assert_allclose(c2w, np.stack(ref.poses_se3), atol=1e-12)
+    out = tmp_path / "est.txt"
+    write_tum(out, stamps, c2w)
+    stamps2, c2w2 = read_tum(out)
+    np.testing.assert_allclose(stamps2, stamps, atol=1e-6)
+    np.testing.assert_allclose(c2w2, c2w, atol=1e-10)
+
+
+def test_matrices_round_trip_and_keep_missing_rows(tmp_path):
+    gt = _real_gt("replica")
+    np.testing.assert_array_equal(gt, np.loadtxt(REPLICA_GT).reshape(-1, 4, 4))
+    poses = gt.copy()
+    poses[2] = -np.inf
+    out = tmp_path / "traj.txt"
+    write_matrices(out, poses)
+    back = read_matrices(out)
+    np.testing.assert_allclose(back[[0, 1, 3]], gt[[0, 1, 3]], rtol=1e-11, atol=1e-12)
+    assert np.isneginf(back[2]).all()
+    assert ate(gt, back)["n_frames_skipped"] == 1
+
+
+def test_file_errors_name_file_and_line(tmp_path):
+    bad = tmp_path / "bad_tum.txt"
+    bad.write_text("# header\n0.0 1 2 3 0 0 0 1\n1.0 1 2 3 0 0 1\n")
+    with pytest.raises(ValueError, match=r"bad_tum\.txt:3: expected 8 numbers, got 7"):
+        read_tum(bad)
+    bad.write_text("0.0 1 2 3 0 0 0 0\n")
+    with pytest.raises(ValueError, match=r"bad_tum\.txt:1: quaternion"):
+        read_tum(bad)
+    mat = tmp_path / "bad_traj.txt"
+    mat.write_text(" ".join(["1"] * 16) + "\n" + "1 0 0 x" + " 0" * 12 + "\n")
+    with pytest.raises(ValueError, match=r"bad_traj\.txt:1: last row"):
+        read_matrices(mat)
+    mat.write_text(" ".join(map(str, np.eye(4).ravel())) + "\n1 0 0 x" + " 0" * 12 + "\n")
+    with pytest.raises(ValueError, match=r"bad_traj\.txt:2: expected 16 numbers"):
+        read_matrices(mat)
+    with pytest.raises(ValueError, match="cannot write non-finite"):
+        write_tum(tmp_path / "x.txt", [0.0], np.full((1, 4, 4), np.nan))
+
+
+def test_eval_package_all_names_import():
+    import importlib
+
+    eval_pkg = importlib.import_module("neuv_slam.eval")
+    assert len(eval_pkg.__all__) == len(set(eval_pkg.__all__))
+    for name in eval_pkg.__all__:
+        assert getattr(eval_pkg, name) is not None, name
+    for fn in ("ate", "rpe", "reconstruction_metrics", "cull_mesh", "psnr", "ssim", "lpips"):
+        assert fn in eval_pkg.__all__
