@@ -5,8 +5,10 @@ back-projected with the GT poses, Canny edge points first, as the mapper allocat
 9 and 99 copies of exactly the same voxels, 1 km apart, so the rays (random pixels of a frame of the
 original room) meet the same local structure and only the size of the hash tables and parameter tensors
 grows. One step = sample_rays + field_at_samples + render_rays + total_loss, then backward; the median of
-``--iters`` timed steps after ``--warmup`` is reported per map and ray count, plus the per-ray cost ratio
-100x / 1x (target <= 1.5).
+``--iters`` timed steps after ``--warmup`` is reported per map and ray count, with the time of each stage
+(sampling; field query, rendering and loss; backward), plus the per-ray cost ratio largest / smallest map
+(target <= 1.5) for the whole step and for each stage. Configurations are timed round robin with the same
+rays, so load from other processes on a shared machine spreads over all of them.
 
     python scripts/bench_render.py --out bench_render.json
 """
@@ -108,8 +110,9 @@ def make_field(m: HashMV, frame, k) -> VoxelField:
     return field
 
 
-def one_step(m, field, frame, k, n_rays: int, g: torch.Generator) -> tuple[float, int, int]:
-    """Milliseconds of one forward + backward on n_rays random pixels; rays kept; valid samples."""
+def one_step(m, field, frame, k, n_rays: int, g: torch.Generator) -> dict:
+    """One forward + backward on n_rays random pixels: milliseconds in total and per stage, rays kept,
+    valid samples."""
     depth, rgb, c2w = frame
     pix = torch.randint(0, k.width * k.height, (n_rays,), generator=g)
     u, v = pix % k.width, pix // k.width
@@ -118,16 +121,25 @@ def one_step(m, field, frame, k, n_rays: int, g: torch.Generator) -> tuple[float
     near = torch.full_like(t_gt, 0.1)
     start = time.perf_counter()
     s = sample_rays(m, rays_o, rays_d, near, t_gt + FAR_MARGIN, jitter=g)
+    sampled = time.perf_counter()
     sdf, col = field_at_samples(m, field, s)
     out = render_rays(sdf, col, s.t, s.valid, TRUNCATION, s.delta)
     loss, _ = total_loss(
         out, sdf, s.t, s.valid, rgb[v, u][s.ray_index], t_gt[s.ray_index], TRUNCATION, LossWeights()
     )
+    forward = time.perf_counter()
     loss.backward()
-    elapsed = time.perf_counter() - start
+    end = time.perf_counter()
     for p in field.parameters():
         p.grad = None
-    return elapsed * 1e3, s.ray_index.numel(), int(s.valid.sum())
+    return {
+        "ms": (end - start) * 1e3,
+        "sample_ms": (sampled - start) * 1e3,
+        "field_render_loss_ms": (forward - sampled) * 1e3,
+        "backward_ms": (end - forward) * 1e3,
+        "kept": s.ray_index.numel(),
+        "samples": int(s.valid.sum()),
+    }
 
 
 def main() -> None:
@@ -171,24 +183,34 @@ def main() -> None:
     results = []
     for (copies, n), steps in runs.items():
         stats = maps[copies][0].memory_stats()
-        ms = statistics.median(s[0] for s in steps)
-        kept = statistics.mean(s[1] for s in steps)
+        ms = statistics.median(s["ms"] for s in steps)
+        kept = statistics.mean(s["kept"] for s in steps)
         row = {
             "copies": copies,
             **{key: stats[key] for key in ("sparse_voxels", "dense_voxels", "vertices")},
             "rays": n,
             "ms_fwd_bwd_median": round(ms, 2),
-            "ms_fwd_bwd_min": round(min(s[0] for s in steps), 2),
+            "ms_fwd_bwd_min": round(min(s["ms"] for s in steps), 2),
             "ms_per_1k_rays": round(ms / n * 1e3, 2),
+            **{
+                f"{stage}_median": round(statistics.median(s[stage] for s in steps), 2)
+                for stage in ("sample_ms", "field_render_loss_ms", "backward_ms")
+            },
             "rays_kept_mean": round(kept, 1),
-            "samples_per_kept_ray": round(statistics.mean(s[2] for s in steps) / kept, 1),
+            "samples_per_kept_ray": round(statistics.mean(s["samples"] for s in steps) / kept, 1),
         }
         results.append(row)
-    ratio = {}
     lo, hi = min(args.copies), max(args.copies)
+    ratio, stage_ratio = {}, {}
     for n in args.rays:
-        per = {r["copies"]: r["ms_per_1k_rays"] for r in results if r["rays"] == n}
-        ratio[str(n)] = round(per[hi] / per[lo], 3)
+        small, big = (
+            next(r for r in results if r["rays"] == n and r["copies"] == c) for c in (lo, hi)
+        )
+        ratio[str(n)] = round(big["ms_per_1k_rays"] / small["ms_per_1k_rays"], 3)
+        stage_ratio[str(n)] = {
+            stage: round(big[f"{stage}_median"] / small[f"{stage}_median"], 3)
+            for stage in ("sample_ms", "field_render_loss_ms", "backward_ms")
+        }
     report = {
         "cpu": cpu_model(),
         "torch": torch.__version__,
@@ -200,11 +222,17 @@ def main() -> None:
         "far": f"observed depth + {FAR_MARGIN} m",
         "results": results,
         f"per_ray_ratio_{hi}x_over_{lo}x": ratio,
+        f"stage_ratio_{hi}x_over_{lo}x": stage_ratio,
     }
     text = json.dumps(report, indent=2)
     print(text)
     if args.out is not None:
         args.out.write_text(text + "\n")
+    print(f"CPU: {report['cpu']}, {report['threads']} torch thread(s)")
+    for n, r in ratio.items():
+        print(
+            f"{n} rays: per-ray cost {hi}x / {lo}x = {r} (target <= 1.5), stages {stage_ratio[n]}"
+        )
 
 
 if __name__ == "__main__":

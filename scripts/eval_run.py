@@ -8,24 +8,22 @@
   timestamps) against `traj_gt.tum`, paired by timestamp; without traj_gt.tum, against the dataset's
   ground truth (the dataset rebuilt from the run's config.yaml, paired by frame and checked by
   timestamp).
-- Reconstruction (neuv_slam.eval.reconstruction) of `mesh.ply` against the GT mesh (`--gt-mesh`, else
-  the config's eval.gt_mesh, else the dataset's own mesh, as the built-in synthetic scene has), both
-  culled to what the cameras observed (`--cull`; `--no-cull-gt` for GT meshes that are culled already,
-  as Replica's cull_replica_mesh, which matches NICE-SLAM's protocol with `--cull frustum`).
+- Reconstruction (neuv_slam.eval.reconstruction) of `mesh.ply` against the GT mesh (`--gt-mesh`,
+  else the config's eval.gt_mesh, else the dataset's own mesh, as the built-in synthetic scene has),
+  both culled to what the cameras observed (`--cull`; `--no-cull-gt` for GT meshes that are culled
+  already, as Replica's cull_replica_mesh, which matches NICE-SLAM's protocol with `--cull frustum`).
 - Rendering: the run's map (neuv_slam.slam.checkpoint.load_run) rendered at the *estimated* pose of
   every k-th processed frame, compared with the input frame: PSNR, SSIM, MS-SSIM, LPIPS (or
   "unavailable" and why), depth L1; comparison pictures in `plots/eval_render_%06d.png`.
 
-Results are merged into metrics.json under the keys `ate`, `rpe`, `reconstruction`, `rendering` and
-`eval` (which ends with `"complete": true`); every other key is left as it was. Relative paths in the
-run's config (data.root, eval.gt_mesh) are taken relative to the current directory, as in the run.
+Results are merged into metrics.json under the keys `ate`, `rpe`, `reconstruction`, `rendering`
+and `eval` (which ends with `"complete": true`); every other key is left as it was. Relative paths
+in the run's config (data.root, eval.gt_mesh) are relative to the current directory, as in the run.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +38,7 @@ from neuv_slam.config import Config, load_config
 from neuv_slam.datasets import RGBDDataset, make_dataset
 from neuv_slam.eval.image_metrics import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
 from neuv_slam.eval.trajectory import ate, read_matrices, read_tum, rpe
+from neuv_slam.slam.outputs import merge_metrics
 
 MS_SSIM_WINDOW = 11
 TIMESTAMP_TOL = 1e-4  # seconds; trajectories are written with 6 decimals
@@ -69,6 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-cull-gt", action="store_true", help="the GT mesh is culled already")
     p.add_argument("--cull-stride", type=int, default=1, help="use every n-th camera for culling")
+    p.add_argument(
+        "--cull-max-edge",
+        type=float,
+        default=0.05,
+        help="subdivide faces to edges <= this (metres) before culling (0 = off)",
+    )
     p.add_argument("--icp", action="store_true", help="ICP-align the reconstruction to the GT mesh")
     p.add_argument("--recon-points", type=int, default=200_000, help="points sampled per mesh")
     p.add_argument("--no-render", action="store_true", help="skip the rendering metrics")
@@ -81,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class _Lazy:
-    """The run's config and dataset, built on first use (many evaluations need neither)."""
+    """The run's config and dataset, built on first use (evaluating from traj_gt.tum without
+    rendering or depth culling never opens the dataset, whose files may not be on this machine)."""
 
     def __init__(self, run_dir: Path):
         self.run_dir = run_dir
@@ -126,15 +132,15 @@ def _pair(ref: np.ndarray, query: np.ndarray) -> np.ndarray:
 
 
 def dataset_frames(run_dir: Path, stamps: np.ndarray, ds: RGBDDataset) -> np.ndarray:
-    """(N,) dataset index of each estimated pose, matched by timestamp (ValueError if one has none)."""
+    """(N,) dataset index of each estimated pose, matched by timestamp (ValueError if none)."""
     idx = _pair(ds.timestamps, stamps)
     missing = np.flatnonzero(idx < 0)
     if missing.size:
         n = int(missing[0])
         raise ValueError(
-            f"{run_dir / 'traj_est.tum'}: pose {n} has timestamp {stamps[n]:.6f}, which no frame of "
-            f"the dataset of config.yaml ({ds.name} {ds.sequence}) has: not the sequence this run "
-            "processed"
+            f"{run_dir / 'traj_est.tum'}: pose {n} has timestamp {stamps[n]:.6f}, which no frame "
+            f"of the dataset of config.yaml ({ds.name} {ds.sequence}) has: not the sequence this "
+            "run processed"
         )
     return idx
 
@@ -219,10 +225,12 @@ def eval_reconstruction(
             depths = _Depths(lazy.dataset, dataset_frames(run_dir, stamps, lazy.dataset))
         kw = {"depths": depths, "mode": args.cull, "stride": args.cull_stride}
         intr = lazy.dataset.intrinsics
-        rec, info["cull_rec"] = cull_mesh(rec, poses, intr, **kw)
+        rec, info["cull_rec"] = cull_mesh(_fine(rec, args.cull_max_edge), poses, intr, **kw)
         if not args.no_cull_gt:
+            gt_mesh = _fine(gt_mesh, args.cull_max_edge)
             gt_mesh, info["cull_gt"] = cull_mesh(gt_mesh, poses, intr, **kw)
         info["cull_poses"] = "ground truth" if poses is gt else "estimated"
+        info["cull_max_edge"] = args.cull_max_edge
     out = reconstruction_metrics(
         rec, gt_mesh, n_points=args.recon_points, align="icp" if args.icp else "none"
     )
@@ -230,14 +238,30 @@ def eval_reconstruction(
         "no culling"
         if args.cull == "none"
         else f"reconstruction{'' if args.no_cull_gt else ' and GT'} culled ({args.cull}, "
-        f"{info['cull_poses']} poses){'; GT mesh culled beforehand' if args.no_cull_gt else ''}"
+        f"{info['cull_poses']} poses, faces first subdivided to edges <= "
+        f"{args.cull_max_edge * 100:g} cm)"
+        + ("; GT mesh culled beforehand" if args.no_cull_gt else "")
     )
     out["protocol"] = f"{culled}; {out['protocol']}"
     return {**out, **info}
 
 
+def _fine(mesh, max_edge: float):
+    """The mesh with every edge <= max_edge metres (0 = as is).
+
+    Culling keeps a face only if all three vertices were seen, so a large face (a wall as two
+    triangles, as the synthetic scene's GT mesh has) that is only partly seen would be lost whole.
+    """
+    import trimesh
+
+    if max_edge <= 0 or mesh.edges_unique_length.max() <= max_edge:
+        return mesh
+    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge, max_iter=16)
+    return trimesh.Trimesh(v, f, process=False)
+
+
 class _Lpips:
-    """LPIPS per frame, or None with `status` saying why it is unavailable (never a made-up number)."""
+    """LPIPS per frame, or None with `status` saying why it is unavailable (never a made-up value)."""
 
     def __init__(self) -> None:
         self.status = "ok"
@@ -371,7 +395,7 @@ def eval_rendering(
         else "all pixels"
     )
     protocol = (
-        f"map rendered at the estimated pose of every {every}-th processed frame "
+        f"map rendered at the estimated pose of every k-th processed frame (k = {every}) "
         f"(keyframes {'excluded' if args.no_keyframes else 'included'}), compared with the input "
         f"frame at {k.width}x{k.height}, rendered colour clamped to [0, 1]; {masking}; "
         "mean over frames of per-frame PSNR, SSIM "
@@ -406,18 +430,6 @@ def _default_load_state(run_dir: Path, device: str):
     return load_run(run_dir, device=device)
 
 
-def merge_metrics(path: Path, update: dict) -> dict:
-    """Merge `update` into the JSON file at `path` (written atomically); other keys are kept."""
-    data = json.loads(path.read_text()) if path.is_file() else {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object")
-    data.update(update)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
-    return data
-
-
 def evaluate(
     run_dir: Path, args: argparse.Namespace, load_state: Callable = _default_load_state
 ) -> dict:
@@ -445,7 +457,7 @@ def evaluate(
         "seconds": time.perf_counter() - start,
         "complete": True,
     }
-    merge_metrics(run_dir / "metrics.json", out)
+    merge_metrics(run_dir, out)
     return out
 
 
@@ -465,7 +477,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "reconstruction" in out:
         r = out["reconstruction"]
         print(
-            f"  Acc {r['acc_cm']:.2f} cm  Comp {r['comp_cm']:.2f} cm  Ratio {r['comp_ratio_pct']:.1f} %"
+            f"  Acc {r['acc_cm']:.2f} cm  Comp {r['comp_cm']:.2f} cm  "
+            f"Ratio {r['comp_ratio_pct']:.1f} %"
         )
     r = out.get("rendering", {})
     if r.get("psnr") is not None:

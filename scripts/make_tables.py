@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY",
-        help="config key (dotted; 'section.*' for a section) that must not split runs into variants, "
+        help="config key (dotted; 'section.*' for a section) that must not split runs into variants "
         f"in addition to {', '.join(IGNORED_KEYS)} (repeatable)",
     )
     parser.add_argument(

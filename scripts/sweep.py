@@ -120,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def report(r) -> None:
         print(
-            f"  {r.status:>9}  {r.job_id}  ({r.seconds:.0f} s){'  ' + r.message if r.message else ''}"
+            f"  {r.status:>9}  {r.job_id}  ({r.seconds:.0f} s)"
+            + (f"  {r.message}" if r.message else "")
         )
 
     results = run_jobs(

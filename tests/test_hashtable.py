@@ -5,7 +5,7 @@ import io
 import pytest
 import torch
 
-from neuv_slam.map.hashtable import EMPTY, TensorHashTable
+from neuv_slam.map.hashtable import EMPTY, GrowableRows, TensorHashTable
 
 
 def check_against(table: TensorHashTable, ref: dict, queries: torch.Tensor) -> None:
@@ -126,3 +126,26 @@ def test_state_dict_round_trip_and_from_items():
         TensorHashTable("cpu").load_state_dict(bad)
     with pytest.raises(ValueError, match="missing"):
         TensorHashTable("cpu").load_state_dict({"keys": bad["keys"]})
+
+
+def test_lookup_default_for_absent_and_negative_keys():
+    g = torch.Generator().manual_seed(5)
+    table = TensorHashTable("cpu", initial_capacity=16)
+    keys = torch.randint(0, 2**62, (7,), generator=g).unique()
+    table.insert(keys, torch.arange(keys.numel()) + 10)
+    queries = torch.cat([keys, torch.tensor([EMPTY, -12345, 3])])
+    got = table.lookup(queries, default=0).tolist()
+    assert got == [*range(10, 10 + keys.numel()), 0, 0, 0]
+
+
+def test_growable_rows_keep_rows_across_doubling():
+    rows = GrowableRows(3, "cpu", capacity=1)
+    ref: list[list[int]] = []
+    g = torch.Generator().manual_seed(6)
+    for size in (0, 1, 2, 5, 40, 3):
+        block = torch.randint(-100, 100, (size, 3), generator=g)
+        rows.append(block)
+        ref.extend(block.tolist())
+        assert rows.view().tolist() == ref and rows.data.shape[0] >= rows.n
+    rows.resize(rows.n + 4)  # new rows read -1 until written
+    assert rows.view()[-4:].tolist() == [[-1, -1, -1]] * 4

@@ -53,7 +53,10 @@ def test_invalid_depth_and_masked_rays_contribute_nothing():
     sdf, t, valid, depth_gt = _samples()
     only0 = sdf_loss(sdf[:1], t[:1], valid[:1], depth_gt[:1], ST)
     fs0 = free_space_loss(sdf[:1], t[:1], valid[:1], depth_gt[:1], ST)
-    for gt, mask in ((torch.tensor([1.0, 0.0], dtype=F64), None), (depth_gt, torch.tensor([True, False]))):
+    for gt, mask in (
+        (torch.tensor([1.0, 0.0], dtype=F64), None),
+        (depth_gt, torch.tensor([True, False])),
+    ):
         sdf2 = sdf.clone()
         sdf2[1] = float("nan")  # whatever the masked ray holds, it must not leak in
         assert math.isclose(float(sdf_loss(sdf2, t, valid, gt, ST, mask)), float(only0))
@@ -87,16 +90,16 @@ def test_total_loss_weights_parts_and_gradients():
     loss, parts = total_loss(render, sdf, t, valid, color_gt, depth_gt, ST, w)
     assert math.isclose(float(parts["rgb"]), 0.2, rel_tol=1e-12)
     assert math.isclose(float(parts["depth"]), 0.02, rel_tol=1e-9)
-    assert math.isclose(float(parts["sdf"]), float(sdf_loss(sdf, t, valid, depth_gt, ST)))
+    assert math.isclose(float(parts["sdf"]), float(sdf_loss(sdf, t, valid, depth_gt, ST).detach()))
     expect = 0.5 * 0.2 + 0.02 + 5000 * parts["sdf"] + 10 * parts["free_space"]
-    assert math.isclose(float(loss), float(expect), rel_tol=1e-12)
+    assert math.isclose(float(loss.detach()), float(expect), rel_tol=1e-12)
     assert not any(p.requires_grad for p in parts.values())
     loss.backward()
     for g in (sdf.grad, color.grad, depth.grad):
         assert bool(torch.isfinite(g).all())
     assert bool((color.grad[1] == 0).all()) and float(depth.grad[1]) == 0.0
     assert float(depth.grad[0]) == pytest.approx(1.0)  # d|D - D_gt| / dD for D > D_gt
-    assert bool((sdf.grad[0, 3] == 0))  # padding
+    assert bool(sdf.grad[0, 3] == 0)  # padding
 
 
 def test_gradients_match_finite_differences():

@@ -9,7 +9,9 @@ from neuv_slam.map.keys import (
     CORNER_OFFSETS,
     KEY_BIAS,
     MAX_ABS_KEY,
+    cell_and_octant,
     pack_keys,
+    pack_or_absent,
     point_keys,
     unique_first,
     unpack_keys,
@@ -109,3 +111,33 @@ def test_unique_first_matches_reference():
                 ref_first.append(i)
         assert first.tolist() == ref_first
         assert inverse.tolist() == [seen[v] for v in values.tolist()]
+
+
+def test_cell_and_octant_of_packed_dense_keys():
+    g = torch.Generator().manual_seed(3)
+    dense = torch.randint(-MAX_ABS_KEY + 1, MAX_ABS_KEY, (3000, 3), generator=g)
+    r = torch.arange(-2, 2)
+    dense = torch.cat([dense, torch.cartesian_prod(r, r, r), torch.tensor([[MAX_ABS_KEY - 1] * 3])])
+    cell, octant = cell_and_octant(pack_keys(dense))
+    want_cell, want_octant = [], []
+    for x, y, z in dense.tolist():
+        want_cell.append(ref_pack(2 * (x // 2), 2 * (y // 2), 2 * (z // 2)))
+        want_octant.append(
+            4 * (x % 2) + 2 * (y % 2) + z % 2
+        )  # Python // and % floor, as the lattice
+    assert cell.tolist() == want_cell and octant.tolist() == want_octant
+
+
+def test_pack_or_absent_marks_unpackable_rows():
+    keys = torch.tensor([[1, 2, 3], [MAX_ABS_KEY + 1, 0, 0], [-4, -5, -6], [0, 0, -(2**40)]])
+    assert pack_or_absent(keys).tolist() == [ref_pack(1, 2, 3), -1, ref_pack(-4, -5, -6), -1]
+    assert pack_or_absent(keys[[0, 2]]).tolist() == pack_keys(keys[[0, 2]]).tolist()
+
+
+def test_package_exports_import():
+    import neuv_slam.map as pkg
+    from neuv_slam.map import allocation, hashmv, hashtable, keys
+
+    for module in (pkg, keys, hashtable, hashmv, allocation):
+        for name in module.__all__:
+            assert getattr(module, name) is not None, f"{module.__name__}.{name}"

@@ -25,7 +25,7 @@ def _random_rays(n: int, seed: int) -> tuple[torch.Tensor, ...]:
 
 def _march_keys(o, d, near, far, cell, step=1e-3):
     """Slow twin: fine uniform march along one ray, floor of every point."""
-    n = int(math.floor((far - near) / step))
+    n = math.floor((far - near) / step)
     t = near + (torch.arange(n, dtype=o.dtype) + 0.5) * step
     return t, torch.floor((o + t[:, None] * d) / cell).to(torch.int64)
 
@@ -123,3 +123,10 @@ def test_bad_input_raises():
         lattice_segments(o, d, torch.zeros(3), torch.ones(3), 0.0)
     with pytest.raises(ValueError, match=r"\(R, 3\)"):
         lattice_segments(o[:, :2], d[:, :2], torch.zeros(3), torch.ones(3), CELL)
+
+
+def test_every_public_name_of_the_package_imports():
+    import neuv_slam.render as render
+
+    for name in render.__all__:
+        assert getattr(render, name) is not None, name

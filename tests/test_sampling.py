@@ -274,3 +274,13 @@ def test_bad_input_raises():
         sample_rays(m, o, d, near, far, max_samples=0)
     with pytest.raises(ValueError, match="near and far"):
         sample_rays(m, o, d, near[:2], far)
+
+
+def test_empty_batches():
+    m = _random_map(0)
+    o = torch.tensor([[5.0, 5.0, 5.0]], dtype=F64)
+    d = torch.tensor([[1.0, 0.0, 0.0]], dtype=F64)  # away from every voxel
+    one = torch.ones(1, dtype=F64)
+    for args in ((o, d, 0 * one, one), (o[:0], d[:0], one[:0], one[:0])):
+        s = sample_rays(m, *args)
+        assert s.ray_index.numel() == 0 and s.t.shape[0] == 0 and s.points.shape[-1] == 3

@@ -1,4 +1,4 @@
-"""Sweeps: grid expansion, resumption (finished runs skipped, half-finished re-run), local pool, Ray.
+"""Sweeps: grid expansion, resumption (finished runs skipped, half-finished re-run), pool, Ray.
 
 No real SLAM runs here: the runner is either an in-process fake or the real subprocess runner with
 a fake SLAM command (a tiny script that writes the completion marker).
@@ -319,3 +319,11 @@ def test_execute_job_never_raises(tmp_path):
 
     result = execute_job(job, broken)
     assert result.status == "failed" and "OSError: no such executable" in result.message
+
+
+def test_every_public_name_imports():
+    import neuv_slam.eval.sweep as sweep
+    import neuv_slam.eval.sweep_grid as sweep_grid
+
+    for module in (sweep, sweep_grid):
+        assert all(hasattr(module, name) for name in module.__all__), module.__name__

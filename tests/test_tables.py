@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import shutil
 import statistics
 import subprocess
 import sys
@@ -174,7 +173,7 @@ def test_seeds_give_mean_and_sample_std(tmp_path):
 
 
 def test_varied_config_key_groups_runs_into_an_ablation(tmp_path):
-    """Canny sweep: two settings x two seeds on room0; the varied keys are found from the configs."""
+    """Canny sweep: two settings x two seeds on room0; the varied keys come from the configs."""
     rmse = {(30, 60): [0.7, 0.9], (50, 100): [1.0, 1.2]}
     for (lo, hi), vals in rmse.items():
         for seed, v in enumerate(vals):
@@ -220,8 +219,9 @@ def test_incomplete_or_malformed_runs_raise_naming_the_file(tmp_path):
 # scripts/eval_run.py on a fake run of the built-in scene (tiny), feeding the tables.
 
 
-def _eval_module():
-    spec = importlib.util.spec_from_file_location("eval_run", REPO / "scripts/eval_run.py")
+def _script(name: str):
+    """A script of scripts/ imported as a module."""
+    spec = importlib.util.spec_from_file_location(name, REPO / f"scripts/{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -268,7 +268,10 @@ def synthetic_run(tmp_path):
     write_matrices(run / "traj_est.txt", est)
     write_tum(run / "traj_est.tum", ds.timestamps, est)
     write_tum(run / "traj_gt.tum", ds.timestamps, gt)
-    shutil.copy(ds.mesh_path, run / "mesh.ply")
+    # The "reconstruction" is the GT surface, finely tessellated as a marching-cubes mesh is.
+    gt_mesh = trimesh.load(ds.mesh_path, force="mesh")
+    v, f = trimesh.remesh.subdivide_to_size(gt_mesh.vertices, gt_mesh.faces, 0.2, max_iter=16)
+    trimesh.Trimesh(v, f).export(run / "mesh.ply")
     (run / "checkpoint.pt").write_bytes(b"")
     pipeline = {"complete": True, "frames": len(ds), "timing": {"fps": 2.0}, "memory": {"x": 1}}
     (run / "metrics.json").write_text(json.dumps(pipeline))
@@ -277,10 +280,19 @@ def synthetic_run(tmp_path):
 
 def test_eval_run_metrics_merge_and_feed_the_tables(synthetic_run):
     run, ds, est, offsets = synthetic_run
-    ev = _eval_module()
+    ev = _script("eval_run")
     state = FakeState(ds, est, keyframes=[0, 5])
     argv = [str(run), "--align", "none", "--every", "5", "--no-keyframes", "--mask-invalid-depth"]
-    argv += ["--recon-points", "20000", "--cull", "frustum", "--images", "1"]
+    argv += [
+        "--recon-points",
+        "20000",
+        "--cull",
+        "frustum",
+        "--cull-max-edge",
+        "0.2",
+        "--images",
+        "1",
+    ]
     out = ev.evaluate(run, ev.build_parser().parse_args(argv), load_state=lambda d, device: state)
     m = json.loads((run / "metrics.json").read_text())
     # Merged: the pipeline's keys are untouched, eval's are added, the eval marker comes last.
@@ -292,14 +304,11 @@ def test_eval_run_metrics_merge_and_feed_the_tables(synthetic_run):
     assert m["ate"]["median_cm"] == pytest.approx(np.median(cm), abs=1e-6)
     assert m["ate"]["gt_source"].startswith("traj_gt.tum")
     assert m["rpe"]["trans_rmse_cm"] == pytest.approx(2.0, abs=1e-6)
-    # Reconstruction: the GT mesh against itself, both culled with the GT cameras.
+    # Reconstruction: the GT surface against the GT mesh, both culled with the GT cameras: only the
+    # sampling floor remains (20k points on the ~40 m2 seen: about 1.6 cm), the same both ways.
     r = m["reconstruction"]
-    mesh = trimesh.load(ds.mesh_path, force="mesh")
-    gt = np.stack([ds.gt_pose(i) for i in range(len(ds))])
-    culled, _ = cull_mesh(mesh, gt, ds.intrinsics, mode="frustum")
-    direct = reconstruction_metrics(culled, culled, n_points=20000)
-    assert r["acc_cm"] == direct["acc_cm"] and r["comp_cm"] == direct["comp_cm"]
-    assert r["acc_cm"] < 1 and r["comp_cm"] < 1 and r["comp_ratio_pct"] > 99
+    assert r["acc_cm"] < 2.5 and r["comp_cm"] < 2.5 and r["comp_ratio_pct"] > 99
+    assert r["acc_cm"] == pytest.approx(r["comp_cm"], rel=0.1)
     assert r["cull_poses"] == "ground truth" and "frustum" in r["protocol"]
     assert r["cull_gt"]["faces_kept"] < r["cull_gt"]["faces_before"]
     # Rendering: frames 0, 5, 10 minus keyframes 0 and 5; PSNR over valid-depth pixels of a
@@ -317,13 +326,31 @@ def test_eval_run_metrics_merge_and_feed_the_tables(synthetic_run):
         assert rend["lpips_status"] == "ok" and rend["lpips"] > 0
     else:
         assert rend["lpips"] is None and rend["lpips_status"].startswith("unavailable")
-    assert "every 5-th" in rend["protocol"] and "invalid input depth excluded" in rend["protocol"]
+    assert "every k-th processed frame (k = 5)" in rend["protocol"]
+    assert "invalid input depth excluded" in rend["protocol"]
     img = cv2.imread(str(run / "plots/eval_render_000010.png"))
     assert img.shape == (2 * 48, 2 * 64, 3)
     assert out["rendering"]["psnr"] == rend["psnr"]
     md = tables_md([run])
     assert f"| Ours | PSNR [dB] ↑ | {expected:.2f} | {expected:.2f} |" in md
     assert f"| Ours | RMSE [cm] ↓ | {np.sqrt(np.mean(cm**2)):.2f} |" in md
+
+
+def test_eval_run_culling_subdivides_large_faces(synthetic_run):
+    """The GT mesh's walls are a few large triangles: culled by the all-vertices-seen rule without
+    subdividing first, the seen parts of the walls vanish from the GT and Acc explodes."""
+    run, ds, _, _ = synthetic_run
+    ev = _script("eval_run")
+    argv = [str(run), "--no-render", "--recon-points", "20000", "--cull", "frustum"]
+    coarse = ev.evaluate(run, ev.build_parser().parse_args([*argv, "--cull-max-edge", "0"]))
+    gt = np.stack([ds.gt_pose(i) for i in range(len(ds))])
+    rec, _ = cull_mesh(trimesh.load(run / "mesh.ply", force="mesh"), gt, ds.intrinsics)
+    ref, _ = cull_mesh(trimesh.load(ds.mesh_path, force="mesh"), gt, ds.intrinsics)
+    direct = reconstruction_metrics(rec, ref, n_points=20000)
+    assert coarse["reconstruction"]["acc_cm"] == direct["acc_cm"] > 5
+    fine = ev.evaluate(run, ev.build_parser().parse_args([*argv, "--cull-max-edge", "0.2"]))
+    assert fine["reconstruction"]["acc_cm"] < 2.5
+    assert "subdivided to edges <= 20 cm" in fine["reconstruction"]["protocol"]
 
 
 def test_eval_run_pairs_dataset_ground_truth_when_traj_gt_is_missing(synthetic_run):
@@ -337,7 +364,40 @@ def test_eval_run_pairs_dataset_ground_truth_when_traj_gt_is_missing(synthetic_r
     assert m["ate"]["gt_source"].startswith("dataset synthetic")
     assert m["ate"]["rmse_cm"] == pytest.approx(np.sqrt(np.mean((offsets * 100) ** 2)), abs=1e-6)
     assert "rendering" not in m
-    # A trajectory from another sequence is refused, naming the frame.
+    # A trajectory from another sequence is refused, naming the pose.
     write_tum(run / "traj_est.tum", ds.timestamps + 0.5, est)
-    proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True)
-    assert proc.returncode == 2 and "pose 0 has timestamp 0.500000" in proc.stderr
+    ev = _script("eval_run")
+    with pytest.raises(ValueError, match=r"pose 0 has timestamp 0\.500000"):
+        ev.evaluate(run, ev.build_parser().parse_args(argv[1:]))
+
+
+def test_plot_convergence_draws_the_rising_curve(tmp_path):
+    pc = _script("plot_convergence")
+    run = tmp_path / "run"
+    run.mkdir()
+    entries = [{"wall_s": t, "psnr": 20 + t / 10, "frame": i} for i, t in enumerate((40, 0, 20))]
+    (run / "convergence.json").write_text(json.dumps(entries))
+    series = pc.read_convergence(run / "convergence.json")
+    assert series[:, 0].tolist() == [0, 20, 40]  # sorted by time
+    assert pc.main([str(run)]) == 0
+    img = cv2.imread(str(run / "plots/convergence.png"))
+    assert img.shape == (pc.H, pc.W, 3)
+    # The curve's colour: its leftmost pixels sit lower in the image than its rightmost ones.
+    ys, xs = np.nonzero((img == pc.PALETTE[0]).all(-1)[: pc.H - pc.BOTTOM, : pc.W - 220])
+    assert ys[xs == xs.min()].mean() > ys[xs == xs.max()].mean()
+    assert pc.nice_ticks(0, 40).tolist() == [0, 10, 20, 30, 40]
+    for bad, match in [
+        ({"wall_s": 1, "psnr": 20}, r"entry 0 is not \{wall_s, psnr, frame\}"),
+        ({"wall_s": 1, "psnr": float("nan"), "frame": 0}, "entry 0 has a non-finite"),
+    ]:
+        (run / "convergence.json").write_text(json.dumps([bad]))
+        with pytest.raises(ValueError, match=match):
+            pc.read_convergence(run / "convergence.json")
+
+
+def test_every_public_name_imports():
+    import neuv_slam.eval.tables as tables
+    import neuv_slam.eval.tables_format as tables_format
+
+    for module in (tables, tables_format):
+        assert all(hasattr(module, name) for name in module.__all__), module.__name__

@@ -1,6 +1,7 @@
 """SDF volume rendering: a per-ray loop twin (values and gradients), the weight's peak, padding and empty
 rays, and depth of an analytic plane rendered through hashMV samples (analytic SDF, then the real VDF)."""
 
+import itertools
 import math
 
 import pytest
@@ -20,7 +21,7 @@ def _slow_render(sdf, rgb, t, valid, st, delta=None, band=None):
     for r in range(sdf.shape[0]):
         idx = [i for i in range(sdf.shape[1]) if valid[r, i]]
         t_cross = None
-        for a, b in zip(idx[:-1], idx[1:], strict=True):
+        for a, b in itertools.pairwise(idx):
             if sdf[r, a] > 0 >= sdf[r, b]:
                 s_a, s_b = sdf[r, a].detach(), sdf[r, b].detach()
                 t_cross = t[r, a] + (t[r, b] - t[r, a]) * s_a / (s_a - s_b)
@@ -102,16 +103,23 @@ def test_padding_is_ignored_even_when_nan():
     assert bool(torch.isfinite(sdf2.grad).all())
 
 
-def test_rays_without_weight_are_flagged_not_nan():
-    sdf = torch.tensor([[0.0, 0.1], [100.0, 100.0]], dtype=torch.float32, requires_grad=True)
-    rgb = torch.ones(2, 2, 3)
-    t = torch.tensor([[1.0, 1.1], [1.0, 1.1]])
-    valid = torch.tensor([[False, False], [True, True]])  # no sample; weights underflow to 0
+def test_rays_without_samples_are_flagged_and_underflow_still_renders():
+    sdf = torch.tensor([[0.0, 0.1], [100.0, 100.2], [100.0, 0.0]], requires_grad=True)
+    rgb = torch.tensor([[[1.0, 1.0, 1.0]] * 2, [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], [[0.5] * 3] * 2])
+    t = torch.tensor([[1.0, 1.1], [1.0, 1.1], [1.0, 1.1]])
+    # Ray 0: no valid sample. Ray 1: float32 weights underflow to 0 (|s| / st = 1e4), yet the ratio is
+    # defined: the nearer sample is e^20 times heavier. Ray 2: padding beyond the valid sample.
+    valid = torch.tensor([[False, False], [True, True], [True, False]])
     out = render_rays(sdf, rgb, t, valid, 0.01)
-    assert out.ok.tolist() == [False, False]
-    assert out.depth.tolist() == [0.0, 0.0] and bool((out.color == 0).all())
+    out_d = out._replace(depth=out.depth.detach(), color=out.color.detach())
+    assert out.ok.tolist() == [False, True, True]
+    assert float(out.weight_sum[1].detach()) == 0.0  # the raw weights did underflow
+    assert float(out_d.depth[0]) == 0.0 and bool((out_d.color[0] == 0).all())
+    assert float(out_d.depth[1]) == pytest.approx(1.0 + 0.1 / (1 + math.exp(20)), abs=1e-6)
+    assert float(out_d.color[1, 0]) == pytest.approx(1 / (1 + math.exp(20)), abs=1e-6)
+    assert float(out_d.depth[2]) == 1.0
     (out.depth.sum() + out.color.sum()).backward()
-    assert bool(torch.isfinite(sdf.grad).all())
+    assert bool(torch.isfinite(sdf.grad).all()) and bool((sdf.grad[0] == 0).all())
 
 
 def test_first_crossing_matches_a_loop():
@@ -120,7 +128,7 @@ def test_first_crossing_matches_a_loop():
     t_cross, found = first_crossing(sdf, t, valid)
     for r in range(sdf.shape[0]):
         idx = [i for i in range(sdf.shape[1]) if valid[r, i]]
-        hits = [(a, b) for a, b in zip(idx[:-1], idx[1:], strict=True) if sdf[r, a] > 0 >= sdf[r, b]]
+        hits = [(a, b) for a, b in itertools.pairwise(idx) if sdf[r, a] > 0 >= sdf[r, b]]
         assert bool(found[r]) == bool(hits)
         if hits:
             a, b = hits[0]

@@ -22,12 +22,13 @@ from neuv_slam.map.hashtable import GrowableRows, TensorHashTable
 from neuv_slam.map.keys import (
     CORNER_OFFSETS,
     MAX_ABS_KEY,
+    cell_and_octant,
     out_of_range,
     pack_keys,
+    pack_or_absent,
     pack_unchecked,
     point_keys,
     unique_first,
-    weighted_sum3,
 )
 
 __all__ = ["AllocResult", "HashMV"]
@@ -63,15 +64,10 @@ def _check_int(x: torch.Tensor, name: str, what: str, width: int | None = None) 
         )
 
 
-def _child(dense_keys: torch.Tensor) -> torch.Tensor:
-    """Octant of each dense cell in its sparse cell, CORNER_OFFSETS order: (N, 3) int64 -> (N,) int64."""
-    # & 1 on two's complement is the floor remainder, also for negative keys.
-    return weighted_sum3(dense_keys & 1, 1)
-
-
 def _decode(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Owner codes (2 * id + level, -1 = none) -> level (-1, 0, 1) and voxel id (-1 = none)."""
-    return torch.where(code >= 0, code & 1, -1), code >> 1  # -1 >> 1 stays -1
+    # code >> 63 is 0 for codes >= 0 and -1 (all bits) for -1, which the | turns into level -1.
+    return (code & 1) | (code >> 63), code >> 1
 
 
 class HashMV:
@@ -82,9 +78,10 @@ class HashMV:
     Index layout: one hash table maps each occupied sparse *cell* (holding a sparse voxel, dense
     voxels, or both) to a row with the cell's sparse voxel id and, for each of its 8 octants (the dense
     cells inside it), the owner code ``2 * id + level`` of the voxel that owns that octant under the
-    ownership rule (-1 = none). A point query is one hash lookup and one gather; since every point
-    query goes through it, that table runs at load <= 1/4. A second table maps dense-lattice vertex
-    coordinates to vertex ids (used by allocation only).
+    ownership rule (-1 = none). The table stores 8 * row, and row 0 is an all -1 sentinel that absent
+    cells read (lookup default 0), so a point query is one hash lookup, an add and one gather; since
+    every point query goes through it, that table runs at load <= 1/4. A second table maps
+    dense-lattice vertex coordinates to vertex ids (used by allocation only).
     """
 
     def __init__(
@@ -107,46 +104,66 @@ class HashMV:
         self._verts = TensorHashTable(self.device, 4 * cap)
         self._cell_sparse = GrowableRows(1, self.device, cap)
         self._owner = GrowableRows(8, self.device, cap)
-        self._arrays = {n: GrowableRows(w, self.device, 2 * cap) for n, w in _ARRAYS.items()}
+        self._cell_sparse.resize(1)  # row 0: the all -1 sentinel (new rows start as -1)
+        self._owner.resize(1)
+        # Row i holds sparse voxel i's and dense voxel i's entries side by side, so that one gather at
+        # row 2 * id + level (of the (-1, width) view) serves a mixed batch of both levels.
+        self._pair_keys = GrowableRows(6, self.device, cap)
+        self._pair_vertices = GrowableRows(16, self.device, cap)
+        self._n = [0, 0]  # sparse, dense voxel counts
+        self._vertex_coords = GrowableRows(3, self.device, 2 * cap)
         self._corners = CORNER_OFFSETS.to(self.device)
 
     # -- sizes and views (views of the used rows: read, never write) ----------------------------------
     @property
     def num_sparse(self) -> int:
-        return self._arrays["sparse_keys"].n
+        return self._n[0]
 
     @property
     def num_dense(self) -> int:
-        return self._arrays["dense_keys"].n
+        return self._n[1]
 
     @property
     def num_vertices(self) -> int:
-        return self._arrays["vertex_coords"].n
+        return self._vertex_coords.n
 
     @property
     def sparse_keys(self) -> torch.Tensor:
-        """(Ns, 3) int64 sparse voxel keys; row = sparse voxel id."""
-        return self._arrays["sparse_keys"].view()
+        """(Ns, 3) int64 sparse voxel keys; row = sparse voxel id (a strided view)."""
+        return self._pair_keys.data[: self._n[0], :3]
 
     @property
     def dense_keys(self) -> torch.Tensor:
-        """(Nd, 3) int64 dense voxel keys; row = dense voxel id."""
-        return self._arrays["dense_keys"].view()
+        """(Nd, 3) int64 dense voxel keys; row = dense voxel id (a strided view)."""
+        return self._pair_keys.data[: self._n[1], 3:]
 
     @property
     def sparse_vertices(self) -> torch.Tensor:
-        """(Ns, 8) int64 vertex ids of each sparse voxel, CORNER_OFFSETS order."""
-        return self._arrays["sparse_vertices"].view()
+        """(Ns, 8) int64 vertex ids of each sparse voxel, CORNER_OFFSETS order (a strided view)."""
+        return self._pair_vertices.data[: self._n[0], :8]
 
     @property
     def dense_vertices(self) -> torch.Tensor:
-        """(Nd, 8) int64 vertex ids of each dense voxel, CORNER_OFFSETS order."""
-        return self._arrays["dense_vertices"].view()
+        """(Nd, 8) int64 vertex ids of each dense voxel, CORNER_OFFSETS order (a strided view)."""
+        return self._pair_vertices.data[: self._n[1], 8:]
 
     @property
     def vertex_coords(self) -> torch.Tensor:
         """(V, 3) int64 dense-lattice coordinates of each vertex (position = coords * dense_size)."""
-        return self._arrays["vertex_coords"].view()
+        return self._vertex_coords.view()
+
+    def _append_voxels(
+        self, level: int, keys: torch.Tensor, vertices: torch.Tensor
+    ) -> torch.Tensor:
+        """Store new voxels of one level (keys (k, 3), vertex ids (k, 8)); returns their ids (k,)."""
+        n0 = self._n[level]
+        n1 = n0 + keys.shape[0]
+        for pair, rows in ((self._pair_keys, keys), (self._pair_vertices, vertices)):
+            w = rows.shape[1]
+            pair.resize(n1)
+            pair.data[n0:n1, level * w : (level + 1) * w] = rows
+        self._n[level] = n1
+        return torch.arange(n0, n1, device=self.device)
 
     # -- keys ------------------------------------------------------------------------------------------
     def _scaled(self, points: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
@@ -176,20 +193,16 @@ class HashMV:
         dense = torch.floor(self._scaled(points, "point_voxel_keys")[0]).to(torch.int64)
         return dense >> 1, dense
 
-    def _rows_of(self, cell_keys: torch.Tensor, packable: bool = False) -> torch.Tensor:
-        """Row of each sparse cell (N, 3) int64, -1 where unoccupied (or beyond the packable range)."""
-        if packable or cell_keys.numel() == 0 or not out_of_range(cell_keys, MAX_ABS_KEY):
-            return self._cells.lookup(pack_unchecked(cell_keys))
-        ok = (cell_keys.abs() <= MAX_ABS_KEY).all(dim=1)
-        packed = torch.full((cell_keys.shape[0],), -1, dtype=torch.int64, device=self.device)
-        packed[ok] = pack_unchecked(cell_keys[ok])
-        return self._cells.lookup(packed)
+    def _owners(self, packed_dense: torch.Tensor) -> torch.Tensor:
+        """Owner code (2 * id + level, -1 = none) of each packed dense cell (N,) int64."""
+        cell, octant = cell_and_octant(packed_dense)
+        return self._owner.data.view(-1).take(self._cells.lookup(cell, default=0) + octant)
 
-    def _owners(self, dense_keys: torch.Tensor, packable: bool = False) -> torch.Tensor:
-        """Owner code of each dense cell (N, 3) int64: 2 * id + level, -1 where no voxel covers it."""
-        rows = self._rows_of(dense_keys >> 1, packable)
-        flat = (rows * 8 + _child(dense_keys)).clamp(min=0)
-        return torch.where(rows >= 0, self._owner.data.view(-1).take(flat), -1)
+    def _sparse_of_cells(self, sparse_cell_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sparse voxel id (N,) of each sparse cell (N, 3) int64 (-1 = none), and whether the cell is
+        occupied at all (N,) bool."""
+        base = self._cells.lookup(pack_or_absent(2 * sparse_cell_keys), default=0)
+        return self._cell_sparse.data.view(-1).take(base >> 3), base > 0
 
     # -- allocation ------------------------------------------------------------------------------------
     def allocate(self, points: torch.Tensor, is_edge: torch.Tensor) -> AllocResult:
@@ -229,13 +242,14 @@ class HashMV:
         if dense.numel() and out_of_range(dense, _MAX_DENSE_KEY):
             limit = _MAX_DENSE_KEY * self.dense_size
             raise ValueError(f"HashMV.allocate: points beyond +-{limit:.0f} m from the origin")
-        ns0, nd0, nv0 = self.num_sparse, self.num_dense, self.num_vertices
+        nv0 = self.num_vertices
 
         order = torch.cat([torch.nonzero(is_edge).squeeze(1), torch.nonzero(~is_edge).squeeze(1)])
-        first, _ = unique_first(pack_unchecked(dense[order]))
+        packed = pack_unchecked(dense[order])
+        first, _ = unique_first(packed)
         cells = dense[order[first]]
         cell_edge = is_edge[order[first]] & self.multires
-        free = self._owners(cells, packable=True) < 0
+        free = self._owners(packed[first]) < 0
         new_dense = cells[cell_edge & free]
         cand = (cells >> 1)[~cell_edge & free]
         new_sparse = cand[unique_first(pack_unchecked(cand))[0]]
@@ -252,18 +266,11 @@ class HashMV:
         self._verts.insert(
             packed[fresh], nv0 + torch.arange(fresh.numel(), device=self.device), check=False
         )
+        self._vertex_coords.append(corners[fresh])
         vid = vid.reshape(-1, 8)
         b = new_dense.shape[0]
-        for name, rows in (
-            ("vertex_coords", corners[fresh]),
-            ("dense_keys", new_dense),
-            ("dense_vertices", vid[:b]),
-            ("sparse_keys", new_sparse),
-            ("sparse_vertices", vid[b:]),
-        ):
-            self._arrays[name].append(rows)
-        dense_ids = torch.arange(nd0, self.num_dense, device=self.device)
-        sparse_ids = torch.arange(ns0, self.num_sparse, device=self.device)
+        dense_ids = self._append_voxels(1, new_dense, vid[:b])
+        sparse_ids = self._append_voxels(0, new_sparse, vid[b:])
         self._index_voxels(new_dense, dense_ids, new_sparse, sparse_ids)
         return AllocResult(
             sparse_ids, dense_ids, torch.arange(nv0, self.num_vertices, device=self.device)
@@ -277,20 +284,21 @@ class HashMV:
         sparse_ids: torch.Tensor,
     ) -> None:
         """Enter new voxels (keys unique per level, not yet indexed) into the cell table and rows."""
-        packed = pack_unchecked(torch.cat([dense_keys >> 1, sparse_keys]))
-        rows = self._cells.lookup(packed)
+        cell_d, octant = cell_and_octant(pack_unchecked(dense_keys))
+        packed = torch.cat([cell_d, pack_unchecked(2 * sparse_keys)])
+        rows = self._cells.lookup(packed) >> 3  # -1 stays -1
         missing = torch.nonzero(rows < 0).squeeze(1)
         first, inv = unique_first(packed[missing])
         r0, n_new = self._cell_sparse.n, first.numel()
         rows[missing] = r0 + inv
         self._cells.insert(
-            packed[missing[first]], r0 + torch.arange(n_new, device=self.device), check=False
+            packed[missing[first]], 8 * (r0 + torch.arange(n_new, device=self.device)), check=False
         )
-        self._cell_sparse.append(torch.full((n_new, 1), -1, dtype=torch.int64, device=self.device))
-        self._owner.append(torch.full((n_new, 8), -1, dtype=torch.int64, device=self.device))
+        self._cell_sparse.resize(r0 + n_new)
+        self._owner.resize(r0 + n_new)
         b = dense_keys.shape[0]
         owner = self._owner.data
-        owner[rows[:b], _child(dense_keys)] = 2 * dense_ids + 1
+        owner[rows[:b], octant] = 2 * dense_ids + 1
         # A sparse voxel owns the octants of its cell that no dense voxel owns (dense codes are odd).
         rs = rows[b:]
         block = owner[rs]
@@ -306,11 +314,10 @@ class HashMV:
             )
         _check_int(keys, "lookup_voxels", "keys", 3)
         keys = keys.to(self.device)
-        if level == 1:
-            lv, vid = _decode(self._owners(keys))
-            return torch.where(lv == 1, vid, -1)
-        rows = self._rows_of(keys)
-        return torch.where(rows >= 0, self._cell_sparse.data[rows.clamp(min=0), 0], -1)
+        if level == 0:
+            return self._sparse_of_cells(keys)[0]
+        lv, vid = _decode(self._owners(pack_or_absent(keys)))
+        return torch.where(lv == 1, vid, -1)
 
     def locate(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Owning voxel of each point (the dense voxel containing it wins over the sparse one).
@@ -319,12 +326,13 @@ class HashMV:
         voxel_id (N,) int64 at that level (-1 for none).
         """
         q, packable = self._scaled(points, "locate")
-        return _decode(self._owners(torch.floor(q).to(torch.int64), packable))
+        dense = torch.floor(q).to(torch.int64)
+        return _decode(self._owners(pack_or_absent(dense, packable)))
 
     def coarse_occupied(self, sparse_cell_keys: torch.Tensor) -> torch.Tensor:
         """Whether each sparse cell holds a sparse voxel or any dense voxel: (N, 3) int64 -> (N,) bool."""
         _check_int(sparse_cell_keys, "coarse_occupied", "sparse_cell_keys", 3)
-        return self._rows_of(sparse_cell_keys.to(self.device)) >= 0
+        return self._sparse_of_cells(sparse_cell_keys.to(self.device))[1]
 
     def _check_voxels(self, level: torch.Tensor, voxel_id: torch.Tensor, name: str) -> None:
         _check_int(level, name, "level")
@@ -343,22 +351,11 @@ class HashMV:
                 f"allocated voxel ({self.num_sparse} sparse, {self.num_dense} dense)"
             )
 
-    def _per_level(
-        self, level: torch.Tensor, voxel_id: torch.Tensor, sparse, dense
-    ) -> torch.Tensor:
-        """Rows of ``dense`` (level 1) or ``sparse`` (level 0) tables, gathered by voxel id."""
-        out = torch.empty((level.shape[0], sparse.shape[1]), dtype=sparse.dtype, device=self.device)
-        d = torch.nonzero(level == 1).squeeze(1)
-        s = torch.nonzero(level != 1).squeeze(1)
-        out[d] = dense.index_select(0, voxel_id.index_select(0, d))
-        out[s] = sparse.index_select(0, voxel_id.index_select(0, s))
-        return out
-
     def voxel_vertex_ids(self, level: torch.Tensor, voxel_id: torch.Tensor) -> torch.Tensor:
         """Corner vertex ids: level (N,) int64 in {0, 1}, voxel_id (N,) int64 -> (N, 8) int64."""
         level, voxel_id = level.to(self.device), voxel_id.to(self.device)
         self._check_voxels(level, voxel_id, "voxel_vertex_ids")
-        return self._per_level(level, voxel_id, self.sparse_vertices, self.dense_vertices)
+        return self._pair_vertices.data.view(-1, 8).index_select(0, 2 * voxel_id + level)
 
     def local_coords(
         self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
@@ -372,9 +369,9 @@ class HashMV:
         q, _ = self._scaled(points, "local_coords")
         level, voxel_id = level.to(self.device), voxel_id.to(self.device)
         self._check_voxels(level, voxel_id, "local_coords")
-        origin = self._per_level(level, voxel_id, 2 * self.sparse_keys, self.dense_keys)
-        edge = torch.where(level == 1, 1.0, 2.0).to(q.dtype)[:, None]
-        return ((q - origin.to(q.dtype)) / edge).clamp(0.0, 1.0)
+        key = self._pair_keys.data.view(-1, 3).index_select(0, 2 * voxel_id + level)
+        edge = (2 - level).to(q.dtype)[:, None]  # voxel edge in dense-lattice units
+        return (q / edge - key.to(q.dtype)).clamp(0.0, 1.0)
 
     def vertex_positions(
         self, vertex_ids: torch.Tensor, dtype: torch.dtype = torch.float32
@@ -392,7 +389,9 @@ class HashMV:
     def state_dict(self) -> dict:
         """voxel_size, multires and the arrays of ``_ARRAYS`` (copies); indices are rebuilt on load."""
         d: dict = {"voxel_size": self.voxel_size, "multires": self.multires}
-        d.update({n: a.view().clone() for n, a in self._arrays.items()})
+        d.update(
+            {n: getattr(self, n).clone(memory_format=torch.contiguous_format) for n in _ARRAYS}
+        )
         return d
 
     @classmethod
@@ -432,8 +431,9 @@ class HashMV:
                     f"HashMV.from_state_dict: '{n}' disagrees with the voxel keys and 'vertex_coords'"
                 )
         m._verts.insert(pack_keys(t["vertex_coords"]), torch.arange(nv, device=device), check=False)
-        for n in _ARRAYS:
-            m._arrays[n].append(t[n])
+        m._vertex_coords.append(t["vertex_coords"])
+        m._append_voxels(0, t["sparse_keys"], t["sparse_vertices"])
+        m._append_voxels(1, t["dense_keys"], t["dense_vertices"])
         m._index_voxels(
             t["dense_keys"],
             torch.arange(count["dense_keys"], device=device),
@@ -445,21 +445,29 @@ class HashMV:
     def memory_stats(self) -> dict:
         """Voxel counts per level, vertices, occupied sparse cells, and MB held by indices and id arrays
         (allocated capacity). Vertex parameters (SDF, features) live with the field, not here."""
-        rows = (self._cell_sparse, self._owner, *self._arrays.values())
+        rows = (
+            self._cell_sparse,
+            self._owner,
+            self._pair_keys,
+            self._pair_vertices,
+            self._vertex_coords,
+        )
         nbytes = self._cells.memory_bytes() + self._verts.memory_bytes()
         nbytes += sum(r.data.numel() * r.data.element_size() for r in rows)
         return {
             "sparse_voxels": self.num_sparse,
             "dense_voxels": self.num_dense,
             "vertices": self.num_vertices,
-            "cells": self._cell_sparse.n,
+            "cells": self._cell_sparse.n - 1,
             "index_mb": nbytes / 2**20,
         }
 
     def to(self, device: torch.device | str) -> HashMV:
         """Move the map to ``device`` in place; returns self."""
         self.device = torch.device(device)
-        for x in (self._cells, self._verts, self._cell_sparse, self._owner, *self._arrays.values()):
+        for x in (self._cells, self._verts, self._cell_sparse, self._owner):
+            x.to(self.device)
+        for x in (self._pair_keys, self._pair_vertices, self._vertex_coords):
             x.to(self.device)
         self._corners = self._corners.to(self.device)
         return self

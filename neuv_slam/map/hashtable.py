@@ -120,26 +120,28 @@ class TensorHashTable:
             idx, k = idx.index_select(0, rest), k.index_select(0, rest)
             pos = (pos.index_select(0, rest) + 1) & mask
 
-    def lookup(self, keys: torch.Tensor) -> torch.Tensor:
-        """Values of keys: (N,) int64 -> (N,) int64, -1 where the key is absent (or negative)."""
+    def lookup(self, keys: torch.Tensor, default: int = EMPTY) -> torch.Tensor:
+        """Values of keys: (N,) int64 -> (N,) int64, ``default`` where the key is absent (or negative)."""
         _check_keys(keys, "lookup")
         keys = keys.to(self.device)
         if self._count == 0 or keys.numel() == 0:
-            return torch.full_like(keys, EMPTY)
+            return torch.full_like(keys, default)
         mask = self.capacity - 1
         # The first probe runs over the whole batch uncompacted (most keys settle there); later rounds
         # carry only the keys still probing (one nonzero + index_select per round is the cheap form).
-        # Negative keys need no special case: they stop at the first empty slot, and should -1 itself
-        # "match" one there, it reads that slot's value, which is -1 as well.
+        # Negative keys stop at the first empty slot and never match (-1 "matches" an empty slot, so
+        # hits are slot == key != EMPTY).
         pos = self._slots(keys)
         slot = self._keys.index_select(0, pos)
-        out = torch.where(slot == keys, self._values.index_select(0, pos), EMPTY)
-        idx = torch.nonzero(slot.ne(keys) & slot.ne(EMPTY)).squeeze(1)
+        occupied = slot != EMPTY
+        hit = (slot == keys) & occupied
+        out = torch.where(hit, self._values.index_select(0, pos), default)
+        idx = torch.nonzero(occupied & ~hit).squeeze(1)
         k, pos = keys.index_select(0, idx), pos.index_select(0, idx)
         while idx.numel():
             pos = (pos + 1) & mask
             slot = self._keys.index_select(0, pos)
-            h = torch.nonzero(slot == k).squeeze(1)
+            h = torch.nonzero((slot == k) & slot.ne(EMPTY)).squeeze(1)
             out.index_copy_(
                 0, idx.index_select(0, h), self._values.index_select(0, pos.index_select(0, h))
             )
@@ -217,31 +219,37 @@ class TensorHashTable:
 
 
 class GrowableRows:
-    """An (n, width) int64 array on a device with amortised O(1) appends (capacity doubling).
+    """An (n, width) int64 array on a device that grows by capacity doubling (amortised O(1) appends).
 
-    ``data`` is the whole buffer (rows past ``n`` are unused); ``view()`` is the used part.
+    ``data`` is the whole buffer; rows past ``n`` are unused and hold -1.
     """
 
     def __init__(self, width: int, device: torch.device | str, capacity: int = 1024) -> None:
-        self.data = torch.empty((max(1, capacity), width), dtype=torch.int64, device=device)
+        self.data = torch.full((max(1, capacity), width), -1, dtype=torch.int64, device=device)
         self.n = 0
 
     def view(self) -> torch.Tensor:
+        """(n, width) used part (a view)."""
         return self.data[: self.n]
 
-    def append(self, rows: torch.Tensor) -> None:
-        need = self.n + rows.shape[0]
-        if need > self.data.shape[0]:
-            cap = self.data.shape[0]
-            while cap < need:
+    def resize(self, n: int) -> None:
+        """Make rows [0, n) usable (n never shrinks)."""
+        cap = self.data.shape[0]
+        if n > cap:
+            while cap < n:
                 cap *= 2
-            grown = torch.empty(
-                (cap, self.data.shape[1]), dtype=torch.int64, device=self.data.device
+            grown = torch.full(
+                (cap, self.data.shape[1]), -1, dtype=torch.int64, device=self.data.device
             )
             grown[: self.n] = self.data[: self.n]
             self.data = grown
-        self.data[self.n : need] = rows
-        self.n = need
+        self.n = max(self.n, n)
+
+    def append(self, rows: torch.Tensor) -> None:
+        """Append rows: (k, width) int64."""
+        n0 = self.n
+        self.resize(n0 + rows.shape[0])
+        self.data[n0 : self.n] = rows
 
     def to(self, device: torch.device | str) -> GrowableRows:
         """Move the buffer to ``device`` in place; returns self."""

@@ -16,10 +16,15 @@ __all__ = [
     "KEY_BIAS",
     "KEY_BITS",
     "MAX_ABS_KEY",
+    "cell_and_octant",
+    "out_of_range",
     "pack_keys",
+    "pack_or_absent",
+    "pack_unchecked",
     "point_keys",
     "unique_first",
     "unpack_keys",
+    "weighted_sum3",
 ]
 
 KEY_BITS = 21
@@ -75,6 +80,30 @@ def pack_keys(ijk: torch.Tensor) -> torch.Tensor:
             f"({KEY_BITS} bits per axis)"
         )
     return pack_unchecked(ijk)
+
+
+def pack_or_absent(ijk: torch.Tensor, in_range: bool = False) -> torch.Tensor:
+    """Packed keys for lookups: (N, 3) int64 -> (N,) int64, -1 (never a packed key) for rows beyond
+    the packable range, which therefore read as absent. ``in_range`` skips the range check."""
+    if in_range or ijk.numel() == 0 or not out_of_range(ijk, MAX_ABS_KEY):
+        return pack_unchecked(ijk)
+    ok = (ijk.abs() <= MAX_ABS_KEY).all(dim=1)
+    packed = torch.full((ijk.shape[0],), -1, dtype=torch.int64, device=ijk.device)
+    packed[ok] = pack_unchecked(ijk[ok])
+    return packed
+
+
+# A packed dense key keeps each axis' parity in bits 42, 21 and 0 (the bias 2**20 is even). Clearing
+# them gives pack(2 * (key >> 1)), the dense key of octant 0 of the enclosing sparse cell (that cell's
+# key in HashMV's cell table). Multiplying the three bits by _GATHER moves them, carry-free, to bits
+# 63, 62, 61, so one shift reads the octant index 4*ox + 2*oy + oz (CORNER_OFFSETS order).
+_PARITY = (1 << (2 * KEY_BITS)) | (1 << KEY_BITS) | 1
+_GATHER = (1 << (63 - 2 * KEY_BITS)) | (1 << (62 - KEY_BITS)) | (1 << 61)
+
+
+def cell_and_octant(packed_dense: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Packed dense keys (N,) int64 -> (pack(2 * (key >> 1)) (N,), octant index (N,) in [0, 8))."""
+    return packed_dense & ~_PARITY, (((packed_dense & _PARITY) * _GATHER) >> 61) & 7
 
 
 def unpack_keys(packed: torch.Tensor) -> torch.Tensor:

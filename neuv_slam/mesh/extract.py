@@ -40,74 +40,76 @@ __all__ = ["extract_mesh", "save_mesh"]
 
 # Tolerance, in voxel edges, for "this point lies on a voxel face" (float positions of mesh vertices).
 _FACE_EPS = 1e-6
-# Samples closer than this fraction of the lattice step to the iso value are moved off it (metres of SDF:
-# 2 micrometres at 2 cm, far below the float32 precision of the stored field near a surface... of note only
-# in that it is tiny against the lattice step).
-_ISO_EPS = 1e-4
+# SDF samples closer than this (metres) to the iso value are set to +this. Since |s| < 1 m (tanh), every
+# marching-cubes vertex then sits at least ~1e-4 of a lattice step from both ends of its edge: vertices on
+# different edges never coincide (which would make the welded mesh non-manifold) and scikit-image's float32
+# output still shows which coordinate is the fractional one. The surface moves by <= 0.1 mm / |grad s|.
+_ISO_NUDGE = 1e-4
 
 
-def _closed_owner(
-    hmv: HashMV, q: torch.Tensor, n_dense: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Owning voxel of points under closed, dense-first ownership.
+def _block_grids(hmv: HashMV, block_key: torch.Tensor, block_voxels: int) -> list[torch.Tensor]:
+    """Voxel ids around one block: [dense (2b+2)^3, sparse (b+2)^3] int64, -1 = not allocated.
 
-    q: (P, 3) float64 positions in lattice units (world metres / h), on hmv's device; n_dense: lattice
-    cells per dense voxel edge. Returns level (P,) int64 (-1 none, 0 sparse, 1 dense), voxel id (P,)
-    int64 and uvw (P, 3) float64 in [0, 1]. Only points on a voxel face look at their neighbours (the
-    loop is over the 8 fixed neighbour offsets, vectorised over points).
+    Index ``i`` along an axis is the cell ``first - 1 + i`` (a one-cell halo each side, b = block_voxels),
+    so points on the block's faces can see the voxels of the neighbouring blocks.
     """
-    p = q.shape[0]
-    level = torch.full((p,), -1, dtype=torch.int64, device=q.device)
+    grids = []
+    for level, cells in ((1, 2 * block_voxels), (0, block_voxels)):
+        r = torch.arange(-1, cells + 1, device=hmv.device)
+        ax = [block_key[a].item() * cells + r for a in range(3)]
+        keys = torch.stack(torch.meshgrid(*ax, indexing="ij"), dim=-1).reshape(-1, 3)
+        grids.append(hmv.lookup_voxels(level, keys).reshape((cells + 2,) * 3))
+    return grids
+
+
+def _owner(
+    grids: list[torch.Tensor], q: torch.Tensor, n_dense: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Owning voxel of points under closed, dense-first ownership, inside one block.
+
+    grids: from ``_block_grids``; q: (P, 3) float64 positions in lattice units relative to the block's
+    first lattice point (each coordinate in [0, lattice points per block edge]); n_dense: lattice cells
+    per dense voxel edge. Returns level (P,) int64 (-1 none, 0 sparse, 1 dense), voxel id (P,) int64 and
+    uvw (P, 3) float64 in [0, 1]. A point on a voxel face is also offered to the voxel on the other side
+    of the face, in the fixed order of CORNER_OFFSETS, so the owner depends on the point alone.
+    """
+    level = torch.full((q.shape[0],), -1, dtype=torch.int64, device=q.device)
     vid = torch.full_like(level, -1)
     uvw = torch.zeros_like(q)
-    offsets = CORNER_OFFSETS.to(q.device)
-    for lv, cells in ((1, n_dense), (0, 2 * n_dense)):
-        if (hmv.num_dense if lv == 1 else hmv.num_sparse) == 0:
-            continue
+    for lv, grid, cells in ((1, grids[0], n_dense), (0, grids[1], 2 * n_dense)):
         t = q / cells
-        base = torch.floor(t + _FACE_EPS)
+        base = torch.floor(t + _FACE_EPS).to(torch.int64)
         on_face = (t - torch.round(t)).abs() < _FACE_EPS
-        for o in offsets:
-            todo = level < 0
-            if bool(o.any()):
-                todo &= (on_face | (o == 0)).all(dim=1)
-            idx = torch.nonzero(todo).squeeze(1)
-            if idx.numel() == 0:
-                continue
-            key = base[idx] - o
-            found = hmv.lookup_voxels(lv, key.to(torch.int64))
+        for o in CORNER_OFFSETS.to(q.device):
+            todo = (level < 0) & (on_face | (o == 0)).all(dim=1)
+            key = base - o
+            k = (key + 1).clamp(0, grid.shape[0] - 1)  # + 1: the halo; the clamp only guards todo=False
+            found = torch.where(todo, grid[k[:, 0], k[:, 1], k[:, 2]], -1)
             hit = found >= 0
-            idx, key = idx[hit], key[hit]
-            level[idx], vid[idx] = lv, found[hit]
-            uvw[idx] = (t[idx] - key).clamp(0.0, 1.0)
+            level = torch.where(hit, lv, level)
+            vid = torch.where(hit, found, vid)
+            uvw = torch.where(hit[:, None], (t - key).clamp(0.0, 1.0), uvw)
     return level, vid, uvw
 
 
-def _query(hmv: HashMV, field: VoxelField, q: torch.Tensor, n_dense: int, what: str) -> torch.Tensor:
-    """SDF (P,) or RGB (P, 3) of the field at points q (P, 3) lattice units; every point must be owned."""
-    level, vid, uvw = _closed_owner(hmv, q, n_dense)
+def _query(hmv: HashMV, field: VoxelField, owner, what: str) -> np.ndarray:
+    """SDF (P,) or RGB (P, 3) float64 of the field at points with the given (level, id, uvw) owners."""
+    level, vid, uvw = owner
     assert bool((level >= 0).all()), "mesh sample outside every allocated voxel"
     dev = field.sdf_raw.device
     ids = hmv.voxel_vertex_ids(level, vid).to(dev)
     uvw = uvw.to(dev, field.sdf_raw.dtype)
     out = field.query_sdf(ids, uvw) if what == "sdf" else field.query_color(ids, uvw)
-    return out.double().cpu()
+    return out.detach().double().cpu().numpy()
 
 
-def _cell_mask(
-    sparse_local: np.ndarray, dense_local: np.ndarray, block_voxels: int, n_dense: int
-) -> np.ndarray:
-    """(C, C, C) bool cells inside allocated voxels of one block, C = 2 * block_voxels * n_dense.
-
-    sparse_local: (a, 3) sparse keys relative to the block's first sparse cell, in [0, block_voxels);
-    dense_local: (b, 3) dense keys relative to the block's first dense cell, in [0, 2 * block_voxels).
-    """
-    m = 2 * block_voxels
-    occ = np.zeros((m, m, m), dtype=bool)
-    for o in CORNER_OFFSETS.numpy():
-        s = 2 * sparse_local + o
-        occ[s[:, 0], s[:, 1], s[:, 2]] = True
-    occ[dense_local[:, 0], dense_local[:, 1], dense_local[:, 2]] = True
+def _cell_mask(grids: list[torch.Tensor], n_dense: int) -> np.ndarray:
+    """(C, C, C) bool: lattice cells of the block inside an allocated voxel, C = cells per block edge."""
+    dense = grids[0][1:-1, 1:-1, 1:-1] >= 0
+    sparse = grids[1][1:-1, 1:-1, 1:-1] >= 0
+    for axis in range(3):
+        sparse = sparse.repeat_interleave(2, dim=axis)
+    occ = (dense | sparse).cpu().numpy()
     for axis in range(3):
         occ = np.repeat(occ, n_dense, axis=axis)
     return occ
@@ -131,20 +133,35 @@ def _has_crossing(vol: np.ndarray, cells: np.ndarray) -> bool:
     return bool((cells & (lo < 0) & (hi > 0)).any())
 
 
-def _group_by_block(
-    hmv: HashMV, block_voxels: int
-) -> tuple[torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
-    """Block keys (K, 3) of the occupied blocks and, per block, its sparse and dense voxel ids."""
-    sblock = torch.div(hmv.sparse_keys.cpu(), block_voxels, rounding_mode="floor")
-    dblock = torch.div(hmv.dense_keys.cpu(), 2 * block_voxels, rounding_mode="floor")
-    uniq, inv = torch.unique(pack_keys(torch.cat([sblock, dblock])), return_inverse=True)
-    ns = sblock.shape[0]
-    groups = []
-    for part in (inv[:ns], inv[ns:]):
-        order = torch.argsort(part, stable=True)
-        counts = torch.bincount(part, minlength=uniq.numel()).tolist()
-        groups.append(list(torch.split(order, counts)))
-    return unpack_keys(uniq), groups[0], groups[1]
+def _refine_on_edges(v: np.ndarray, vol: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Float64 global lattice positions of marching-cubes vertices, recomputed from the volume.
+
+    v: (M, 3) float32 vertices in block lattice units as scikit-image returns them: each lies on a lattice
+    edge, two coordinates exact integers; vol: the block's samples; origin: (3,) int64 global index of the
+    block's first point. The fraction along the edge is recomputed in float64 from the edge's two samples,
+    lower index first, and added to the edge's global integer start, so a vertex gets the same bits from
+    every block that holds its edge (float32, or adding the origin last, would depend on the block).
+    """
+    frac = np.abs(v - np.round(v))
+    assert ((frac > 0).sum(axis=1) == 1).all(), "marching-cubes vertex not strictly inside one edge"
+    axis = np.argmax(frac, axis=1)
+    rows = np.arange(v.shape[0])
+    lo = np.round(v).astype(np.int64)
+    lo[rows, axis] = np.floor(v[rows, axis]).astype(np.int64)
+    hi = lo.copy()
+    hi[rows, axis] += 1
+    s0 = vol[lo[:, 0], lo[:, 1], lo[:, 2]]
+    s1 = vol[hi[:, 0], hi[:, 1], hi[:, 2]]
+    out = (lo + origin).astype(np.float64)
+    out[rows, axis] += s0 / (s0 - s1)
+    return out
+
+
+def _occupied_blocks(hmv: HashMV, block_voxels: int) -> torch.Tensor:
+    """(K, 3) int64 keys of the blocks (cubes of block_voxels sparse cells) holding any voxel."""
+    sblock = torch.div(hmv.sparse_keys, block_voxels, rounding_mode="floor")
+    dblock = torch.div(hmv.dense_keys, 2 * block_voxels, rounding_mode="floor")
+    return unpack_keys(torch.unique(pack_keys(torch.cat([sblock, dblock])))).cpu()
 
 
 def extract_mesh(
@@ -176,51 +193,40 @@ def extract_mesh(
         raise ValueError(
             f"extract_mesh: field holds {field.capacity} vertices, map has {hmv.num_vertices}"
         )
-    verts: list[np.ndarray] = []
-    faces: list[np.ndarray] = []
+    side = 2 * block_voxels * n_dense  # lattice cells per block edge
+    verts, faces, colors = [], [], []
     count = 0
-    if hmv.num_sparse + hmv.num_dense:
-        block_keys, sparse_of, dense_of = _group_by_block(hmv, block_voxels)
-        side = 2 * block_voxels * n_dense  # cells per block edge
-        skeys, dkeys = hmv.sparse_keys.cpu(), hmv.dense_keys.cpu()
-        with torch.no_grad():
-            for b in range(block_keys.shape[0]):
-                bk = block_keys[b]
-                cells = _cell_mask(
-                    (skeys[sparse_of[b]] - bk * block_voxels).numpy(),
-                    (dkeys[dense_of[b]] - bk * 2 * block_voxels).numpy(),
-                    block_voxels,
-                    n_dense,
-                )
-                need = np.argwhere(_dilate_to_points(cells))
-                origin = (bk * side).numpy()
-                q = torch.from_numpy(need + origin).double().to(hmv.device)
-                vol = np.ones((side + 1,) * 3)
-                sdf = _query(hmv, field, q, n_dense, "sdf").numpy()
-                # A sample at (or within rounding of) the iso value makes several marching-cubes vertices
-                # coincide and the welded mesh non-manifold; nudging it to +eps keeps them apart.
-                sdf[np.abs(sdf) < _ISO_EPS * h] = _ISO_EPS * h
-                vol[need[:, 0], need[:, 1], need[:, 2]] = sdf
-                if not _has_crossing(vol, cells):
-                    continue
-                mask = np.zeros_like(vol, dtype=bool)
-                mask[1:, 1:, 1:] = cells
-                v, f, _, _ = marching_cubes(vol, 0.0, mask=mask)
-                verts.append((v.astype(np.float64) + origin) * h)
-                faces.append(f + count)
-                count += v.shape[0]
+    with torch.no_grad():
+        for bk in _occupied_blocks(hmv, block_voxels):
+            grids = _block_grids(hmv, bk, block_voxels)
+            cells = _cell_mask(grids, n_dense)
+            need = np.argwhere(_dilate_to_points(cells))
+            q = torch.from_numpy(need).to(hmv.device, torch.float64)
+            sdf = _query(hmv, field, _owner(grids, q, n_dense), "sdf")
+            sdf[np.abs(sdf) < _ISO_NUDGE] = _ISO_NUDGE
+            vol = np.ones((side + 1,) * 3)
+            vol[need[:, 0], need[:, 1], need[:, 2]] = sdf
+            if not _has_crossing(vol, cells):
+                continue
+            mask = np.zeros_like(vol, dtype=bool)
+            mask[1:, 1:, 1:] = cells
+            v, f, _, _ = marching_cubes(vol, 0.0, mask=mask)
+            v_global = _refine_on_edges(v, vol, (bk * side).numpy())
+            if with_color:
+                q = torch.from_numpy(v_global - (bk * side).numpy()).to(hmv.device)
+                colors.append(_query(hmv, field, _owner(grids, q, n_dense), "rgb"))
+            verts.append(v_global * h)
+            faces.append(f + count)
+            count += v.shape[0]
     if not verts:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     mesh = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
-    mesh.merge_vertices()
     if with_color:
-        q = torch.from_numpy(np.asarray(mesh.vertices) / h).to(hmv.device)
-        with torch.no_grad():
-            rgb = _query(hmv, field, q, n_dense, "rgb").numpy()
-        rgba = np.concatenate(
-            [np.round(rgb * 255).clip(0, 255), np.full((rgb.shape[0], 1), 255.0)], axis=1
-        )
-        mesh.visual.vertex_colors = rgba.astype(np.uint8)
+        rgb = np.round(np.concatenate(colors) * 255).clip(0, 255)
+        alpha = np.full((rgb.shape[0], 1), 255.0)
+        mesh.visual.vertex_colors = np.concatenate([rgb, alpha], axis=1).astype(np.uint8)
+    # Duplicates are the vertices on block borders, bit-identical from both sides (block-grid origins).
+    mesh.merge_vertices()
     return mesh
 
 

@@ -102,7 +102,7 @@ def lattice_segments(
         t = (planes - o[..., None]) / safe_d[..., None]
         t = torch.maximum(torch.minimum(t, far[:, None, None]), near[:, None, None])
         t = torch.where(steps < count[..., None], t, torch.full_like(t, torch.inf))
-        bounds = torch.cat([near[:, None], t.reshape(t.shape[0], -1), far[:, None]], dim=1)
+        bounds = torch.cat([near[:, None], t.flatten(1), far[:, None]], dim=1)
         bounds = bounds.sort(dim=1).values
         n_seg = 1 + int(count.sum(dim=1).max()) if count.numel() else 1
         t_in, t_out = bounds[:, :n_seg], bounds[:, 1 : n_seg + 1]
@@ -151,8 +151,7 @@ def split_segments(
         bounds = torch.minimum(bounds, seg.t_out[..., None])
         t_in, t_out = bounds[..., :-1], bounds[..., 1:]  # (R, K, 4)
         valid = seg.valid[..., None] & (t_out > t_in)
-        r = t_in.shape[0]
-        t_in, t_out, valid = t_in.reshape(r, -1), t_out.reshape(r, -1), valid.reshape(r, -1)
+        t_in, t_out, valid = t_in.flatten(1), t_out.flatten(1), valid.flatten(1)
         mid = o[:, None, :] + (0.5 * (t_in + t_out))[..., None] * d[:, None, :]
         parent = seg.keys.repeat_interleave(4, dim=1)
         upper = mid >= (2 * parent + 1).to(o.dtype) * half

@@ -225,10 +225,9 @@ def _grid_samples(
     m = torch.arange(width, device=u.device, dtype=u.dtype)
     t = (j0[..., None] + m + u[:, None, None]) * step[..., None]  # (R, K, M)
     ok = (m < count[..., None]) & (t >= iv.t_in[..., None]) & (t < iv.t_out[..., None])
-    r = t.shape[0]
-    index, valid = pack_valid(ok.reshape(r, -1))
+    index, valid = pack_valid(ok.flatten(1))
     run, lo, hi = _runs(iv)
-    out = {"t": _gather(t.reshape(r, -1), index), "valid": valid}
+    out = {"t": _gather(t.flatten(1), index), "valid": valid}
     per_interval = {
         "level": iv.level,
         "voxel_id": iv.voxel_id,
@@ -237,7 +236,7 @@ def _grid_samples(
         "run_hi": hi,
     }
     for name, x in per_interval.items():
-        out[name] = _gather(x[..., None].expand(-1, -1, width).reshape(r, -1), index)
+        out[name] = _gather(x[..., None].expand(-1, -1, width).flatten(1), index)
     return out
 
 
@@ -278,8 +277,9 @@ def sample_rays(
     rays_o: (R, 3) world metres; rays_d: (R, 3) unit directions, world; near, far: (R,) metres along the
     ray (far per ray: observed depth + margin in tracking and mapping, the maximum depth for novel views);
     step_size: sample step as a fraction of each level's voxel edge; max_samples: cap per ray (see the
-    module docstring); jitter: a generator for a random grid offset per ray (deterministic given its
-    state), or None for the fixed offset 0.5.
+    module docstring); jitter: a generator for a random grid offset per ray, ``u = torch.rand(R,
+    generator=jitter)`` drawn on the generator's device (deterministic given its state), or None for the
+    fixed offset 0.5.
     Returns RaySamples of the rays with at least one sample (R' <= R rows, S <= max_samples columns).
     """
     check_rays(rays_o, rays_d, near, far)

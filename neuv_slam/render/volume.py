@@ -6,10 +6,15 @@ are the normalised sums ``D = sum(o d) / sum(o)``, ``C = sum(o c) / sum(o)``; ``
 along the unit ray, so D is too (convert with ``z_per_t`` for z-depth images).
 
 The paper's sums assume one step along the whole ray. With two levels the step changes along a ray (1 cm in
-dense voxels, 2 cm in sparse ones), and unweighted sums would pull D towards the densely sampled side: a
-plane at 30 degrees that straddles both levels renders up to 1 cm off. Passing ``delta`` (the length of ray
-each sample stands for, ``RaySamples.delta``) makes the sums quadratures of the continuous
-``int o t dt / int o dt``, which equal the paper's sums wherever the step is uniform.
+dense voxels, 2 cm in sparse ones), and unweighted sums pull D towards the densely sampled side (a plane
+rendered through a two-level map, tests/test_volume.py: 9-18 mm off at 0-60 degrees). Passing ``delta`` (the
+length of ray each sample stands for, ``RaySamples.delta``) makes the sums quadratures of the continuous
+``int o t dt / int o dt`` (under 1 mm there), which equal the paper's sums wherever the step is uniform.
+
+Far from any surface o_i ~ exp(-|s_i| / st) underflows (float32 below |s| / st ~ 100), although D and C, as
+ratios, stay well defined. They are computed with the weights of each ray rescaled by one constant (its
+largest weight, in the log domain), which the ratios cancel, so every ray with a weighted sample renders and
+passes gradients; ``ok`` is False only for rays without one (no valid sample, or none in the band).
 
 The weights have no transmittance: every zero crossing on a ray counts alike. ``surface_band`` optionally keeps
 only the samples near the first surface (Vox-Fusion masks the samples more than one truncation behind its first
@@ -29,7 +34,6 @@ import torch
 from neuv_slam.render.sampling import RaySamples
 
 __all__ = [
-    "MIN_WEIGHT_SUM",
     "FieldQuery",
     "RenderOut",
     "SampleMap",
@@ -39,16 +43,14 @@ __all__ = [
     "sdf_weights",
 ]
 
-# Below this total weight a ray is reported as not rendered; float32 sigmoids underflow only near 1e-38.
-MIN_WEIGHT_SUM = 1e-10
-
 
 class RenderOut(NamedTuple):
     """Rendered rays.
 
     depth: (R,) metres along the ray; color: (R, 3); weights: (R, S) unnormalised o_i, times delta_i and the
-    surface-band coverage when given (0 on padding and outside the band); weight_sum: (R,) sum of weights; ok: (R,) bool, weight_sum >=
-    MIN_WEIGHT_SUM (rays with ok False get depth 0 and colour 0 and pass no gradient).
+    surface-band coverage when given (0 on padding and outside the band; may underflow to 0, see the
+    module docstring); weight_sum: (R,) their sum; ok: (R,) bool, the ray has a sample of positive weight
+    factor (rays with ok False get depth 0 and colour 0 and pass no gradient).
     """
 
     depth: torch.Tensor
@@ -98,6 +100,12 @@ def sdf_weights(sdf: torch.Tensor, truncation: float) -> torch.Tensor:
     """o = sigmoid(s / st) * sigmoid(-s / st). sdf: (...) metres; truncation: st metres. Returns (...)."""
     x = sdf / truncation
     return torch.sigmoid(x) * torch.sigmoid(-x)
+
+
+def _log_weights(sdf: torch.Tensor, truncation: float) -> torch.Tensor:
+    """log o = log sigmoid(x) + log sigmoid(-x) = -softplus(-x) - softplus(x), finite for every x."""
+    x = sdf / truncation
+    return -torch.nn.functional.softplus(-x) - torch.nn.functional.softplus(x)
 
 
 def first_crossing(
@@ -179,11 +187,21 @@ def render_rays(
     quad = torch.ones_like(t) if delta is None else torch.where(valid, delta, torch.zeros_like(t))
     if surface_band is not None:
         quad = quad * _band_coverage(sdf, t, valid, delta, surface_band)
-    weights = torch.where(valid, sdf_weights(sdf, truncation) * quad, torch.zeros_like(sdf))
-    weight_sum = weights.sum(dim=1)
-    ok = weight_sum >= MIN_WEIGHT_SUM
-    denom = weight_sum.clamp_min(MIN_WEIGHT_SUM)
-    depth = torch.where(ok, (weights * t).sum(dim=1) / denom, torch.zeros_like(denom))
-    color = (weights[..., None] * rgb).sum(dim=1) / denom[:, None]
+    used = valid & (quad > 0)
+    log_w = _log_weights(sdf, truncation) + torch.log(
+        torch.where(used, quad, torch.ones_like(quad))
+    )
+    log_w = torch.where(used, log_w, torch.full_like(log_w, -torch.inf))
+    if log_w.shape[1]:
+        top = log_w.detach().max(dim=1, keepdim=True).values
+    else:
+        top = torch.full((log_w.shape[0], 1), -torch.inf, dtype=t.dtype, device=t.device)
+    ok = torch.isfinite(top[:, 0])
+    # The shift is one constant per ray: the normalised sums below do not depend on it.
+    rel = torch.exp(log_w - torch.where(ok[:, None], top, torch.zeros_like(top)))
+    rel_sum = rel.sum(dim=1).clamp_min(1.0)  # >= 1 (the top sample) wherever ok
+    depth = torch.where(ok, (rel * t).sum(dim=1) / rel_sum, torch.zeros_like(rel_sum))
+    color = (rel[..., None] * rgb).sum(dim=1) / rel_sum[:, None]
     color = torch.where(ok[:, None], color, torch.zeros_like(color))
-    return RenderOut(depth, color, weights, weight_sum, ok)
+    weights = torch.where(used, sdf_weights(sdf, truncation) * quad, torch.zeros_like(sdf))
+    return RenderOut(depth, color, weights, weights.sum(dim=1), ok)

@@ -85,7 +85,7 @@ class NeuralMap:
         points, is_edge = frame_points(
             frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w, point_stride
         )
-        res = self.hmv.allocate(points, is_edge)
+        res = self.hmv.allocate(*self._band_points(points, is_edge, c2w))
         self.field.ensure_capacity(self.hmv.num_vertices, optimizer)
         if self.sdf_init == "depth" and res.new_vertices.numel() > 0:
             xyz = self.hmv.vertex_positions(res.new_vertices)
@@ -94,6 +94,23 @@ class NeuralMap:
             )
             self.field.set_sdf(res.new_vertices, s)
         return res
+
+    def _band_points(
+        self, points: torch.Tensor, is_edge: torch.Tensor, c2w: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each observed point plus the points one truncation in front of and behind it on its ray.
+
+        Rendering needs samples on both sides of the surface (the weight is a bell around the zero
+        crossing); allocating only the voxel that holds the surface point leaves the far side empty
+        whenever the surface lies near a voxel face, and biases rendered depth towards the camera.
+        """
+        centre = c2w[:3, 3]
+        ray = points - centre
+        step = ray * (self.render_cfg.truncation / ray.norm(dim=1, keepdim=True).clamp_min(1e-6))
+        return (
+            torch.cat([points, points - step, points + step]),
+            torch.cat([is_edge, is_edge, is_edge]),
+        )
 
     def coverage(self, frame: FrameData, c2w: torch.Tensor, point_stride: int) -> float:
         """Fraction of the frame's observed points already inside allocated voxels."""
@@ -145,7 +162,9 @@ class NeuralMap:
         s, c = self.field.query(ids, uvw)
         sdf = t.new_zeros(t.shape).index_put((valid,), s)
         rgb = t.new_zeros(*t.shape, 3).index_put((valid,), c)
-        out = render_rays(sdf, rgb, t, valid, cfg.truncation)
+        band = cfg.surface_band if cfg.surface_band > 0 else None
+        sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
+        out = render_rays(sdf, rgb, t, valid, sharp, delta=samples.delta, surface_band=band)
         return RayRender(out, samples, sdf, kept)
 
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:

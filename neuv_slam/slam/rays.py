@@ -11,7 +11,7 @@ from neuv_slam.datasets.frame import Frame, Intrinsics
 from neuv_slam.geometry import pixel_rays
 from neuv_slam.map.allocation import edge_mask
 
-__all__ = ["FrameData", "RayBatch", "frame_to_device", "sample_pixels", "make_rays"]
+__all__ = ["FrameData", "RayBatch", "frame_to_device", "make_rays", "sample_pixels"]
 
 
 @dataclass

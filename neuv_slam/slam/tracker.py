@@ -54,7 +54,7 @@ class Tracker:
         for p in nmap.field.parameters():
             p.requires_grad_(False)
         try:
-            for it in range(1, cfg.iters + 1):
+            for it in range(1, cfg.iters + 1):  # noqa: B007 (read after the loop)
                 t0 = time.perf_counter()
                 c2w = se3_exp(xi) @ c2w0
                 u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
