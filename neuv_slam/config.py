@@ -127,8 +127,12 @@ class RenderConfig:
     truncation: float = 0.05  # SDF truncation distance, metres
     max_samples: int = 96  # samples per ray at most
     max_depth: float = 10.0  # far bound where depth is unknown, metres
-    sharpness: float = 0.0  # sigma of the weight sigm(s/sigma) sigm(-s/sigma), metres (0 = truncation)
-    surface_band: float = 0.0  # only samples within this of the first surface are weighted, m (0 = all)
+    sharpness: float = (
+        0.0  # sigma of the weight sigm(s/sigma) sigm(-s/sigma), metres (0 = truncation)
+    )
+    surface_band: float = (
+        0.0  # only samples within this of the first surface are weighted, m (0 = all)
+    )
 
 
 @dataclass

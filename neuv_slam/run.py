@@ -2,14 +2,13 @@
 
 Everything about the input is checked before the run folder is created (config, dataset, frame 0,
 device), so a bad input leaves nothing behind. The run folder gets the resolved `config.yaml` (with the
-git commit) at the start and `done.json` only when the run finished: a folder without `done.json` is
-not a finished run.
+git commit) at the start; `metrics.json` gets `"complete": true` only when the run finished: a folder
+without it is not a finished run.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import subprocess
 import sys
@@ -21,11 +20,10 @@ import torch
 
 from neuv_slam.config import Config, ConfigError, load_config, save_config
 from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
-from neuv_slam.slam.pipeline import Interrupted, run_slam
+from neuv_slam.slam.pipeline import Interrupted, is_complete, run_slam
 
-__all__ = ["COMPLETION_MARKER", "build_parser", "main", "run_slam"]
+__all__ = ["build_parser", "main", "run_slam"]
 
-COMPLETION_MARKER = "done.json"
 CONFIG_FILE = "config.yaml"
 
 
@@ -125,10 +123,8 @@ def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
         config_path = Path(args.config) if args.config else out_dir / CONFIG_FILE
         if not (out_dir / CONFIG_FILE).is_file():
             raise ConfigError(f"--resume {out_dir}: no {CONFIG_FILE} there (not a run folder)")
-        if (out_dir / COMPLETION_MARKER).is_file():
-            raise ConfigError(
-                f"--resume {out_dir}: that run already finished ({COMPLETION_MARKER})"
-            )
+        if is_complete(out_dir):
+            raise ConfigError(f"--resume {out_dir}: that run already finished (metrics.json)")
     elif args.config:
         config_path = Path(args.config)
     else:
@@ -172,9 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         save_config(cfg, out_dir / CONFIG_FILE, extra=info)
     print(f"{cfg.name}: {len(dataset)} frames of {dataset.name} {dataset.sequence} -> {out_dir}")
     log_handler = _open_log(out_dir / "log.txt")
-    start = time.perf_counter()
     try:
-        summary = run_slam(cfg, dataset, out_dir, resume=bool(args.resume))
+        metrics = run_slam(cfg, dataset, out_dir, resume=bool(args.resume))
     except (ConfigError, DatasetError) as e:  # e.g. an image missing mid-sequence
         print(f"error: {e} (run folder {out_dir} left unfinished)", file=sys.stderr)
         return 2
@@ -186,13 +181,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     finally:
         _close_log(log_handler)
-    done = {
-        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "elapsed_s": time.perf_counter() - start,
-    }
-    (out_dir / COMPLETION_MARKER).write_text(
-        json.dumps({**done, **summary}, indent=2, default=float) + "\n"
-    )
+    if "ate" in metrics:
+        print(f"ATE RMSE {metrics['ate']['rmse_cm']:.2f} cm over {metrics['frames']} frames")
+    print(f"finished: {out_dir} ({metrics['timing']['fps']:.2f} FPS)")
     return 0
 
 

@@ -9,6 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
+
+# One intra-op thread: on a shared 2-core machine the default pool makes the many small tensor ops of
+# these tests up to two orders of magnitude slower, and it keeps results independent of the core count.
+torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_DATA = REPO.parent / "shared" / "data"

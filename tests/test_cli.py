@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,8 @@ import pytest
 import yaml
 
 from neuv_slam.config import load_config
-from neuv_slam.run import COMPLETION_MARKER, main
+from neuv_slam.run import main
+from neuv_slam.slam.pipeline import is_complete
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -21,6 +23,9 @@ def folder_config(tmp_path, make_folder) -> Path:
     path = tmp_path / "mine.yaml"
     path.write_text(
         f"inherit_from: {REPO / 'configs' / 'base.yaml'}\ndata:\n  dataset: folder\n  root: {root}\n"
+        # Few iterations: these tests are about the command line, not about accuracy.
+        "tracking:\n  iters: 2\n  rays: 64\nmapping:\n  iters: 2\n  first_iters: 3\n  rays: 128\n"
+        "output:\n  render_frames: 1\n"
     )
     return path
 
@@ -32,7 +37,7 @@ def test_run_writes_resolved_config_and_marker(tmp_path, folder_config, capsys):
     assert saved["mapping"]["iters"] == 3 and saved["name"] == "mine"
     assert saved["output"]["dir"] == str(out)
     assert len(saved["_run"]["git_commit"]) >= 7 and "mapping.iters=3" in saved["_run"]["command"]
-    assert yaml.safe_load((out / COMPLETION_MARKER).read_text())["frames"] == 4
+    assert json.loads((out / "metrics.json").read_text())["frames"] == 4 and is_complete(out)
     assert load_config(out / "config.yaml").mapping.iters == 3  # the saved config is loadable
     assert "4 frames" in capsys.readouterr().out
 
@@ -41,7 +46,7 @@ def test_default_output_folder(tmp_path, folder_config, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main([str(folder_config), "--preset", "fast"]) == 0
     (run,) = (tmp_path / "outputs" / "mine").iterdir()
-    assert len(run.name) == len("YYYYmmdd-HHMMSS") and (run / COMPLETION_MARKER).is_file()
+    assert len(run.name) == len("YYYYmmdd-HHMMSS") and is_complete(run)
     assert yaml.safe_load((run / "config.yaml").read_text())["tracking"]["iters"] == 10
 
 
@@ -87,7 +92,7 @@ def test_error_mid_sequence_leaves_an_unfinished_folder(tmp_path, folder_config,
     out = tmp_path / "run"
     assert main([str(folder_config), "--output", str(out)]) == 2
     assert "2.png" in capsys.readouterr().err
-    assert (out / "config.yaml").is_file() and not (out / COMPLETION_MARKER).exists()
+    assert (out / "config.yaml").is_file() and not is_complete(out)
 
 
 def test_output_folder_holding_a_run_is_refused(tmp_path, folder_config):
@@ -100,9 +105,10 @@ def test_resume(tmp_path, folder_config):
     out = tmp_path / "run"
     assert main([str(folder_config), "--output", str(out)]) == 0
     assert main(["--resume", str(out)]) == 2  # already finished
-    (out / COMPLETION_MARKER).unlink()
+    metrics = json.loads((out / "metrics.json").read_text())
+    (out / "metrics.json").write_text(json.dumps({**metrics, "complete": False}))
     assert main(["--resume", str(out)]) == 0
-    assert (out / COMPLETION_MARKER).is_file()
+    assert is_complete(out)
     assert main(["--resume", str(tmp_path / "not_a_run")]) == 2
     assert main([]) == 2
 

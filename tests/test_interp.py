@@ -58,7 +58,9 @@ def test_weights_sum_to_one_and_reproduce_linear_functions():
     # A linear function of the corner positions is interpolated exactly.
     corner_pos = CORNER_OFFSETS.to(torch.float64)
     f = corner_pos @ torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64) + 0.5
-    torch.testing.assert_close(w @ f, uvw @ torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64) + 0.5)
+    torch.testing.assert_close(
+        w @ f, uvw @ torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64) + 0.5
+    )
 
 
 def test_gradcheck_float64():

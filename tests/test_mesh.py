@@ -42,7 +42,11 @@ def _sphere_map():
     reps = []
     for c in sparse_c[near(sparse_c, hmv.voxel_size)]:
         k = np.floor(c / hmv.voxel_size).astype(int)
-        free = [2 * k + o for o in itertools.product((0, 1), repeat=3) if tuple(2 * k + o) not in dense_set]
+        free = [
+            2 * k + o
+            for o in itertools.product((0, 1), repeat=3)
+            if tuple(2 * k + o) not in dense_set
+        ]
         if free:
             reps.append((free[0] + 0.5) * d)
     pts = torch.tensor(np.concatenate([dense_c, np.array(reps)]), dtype=torch.float32)
@@ -155,21 +159,25 @@ def test_plane_boundary_only_on_footprint_border(plane):
     assert counts.max() == 2
     mids = np.asarray(mesh.vertices)[uniq[counts == 1]].mean(axis=1)
     # Open edges must have unallocated space right next to them (the slab's outline), never inside.
-    probes = mids[:, None, :] + np.array([[0.005, 0, 0], [-0.005, 0, 0], [0, 0.005, 0], [0, -0.005, 0]])
+    probes = mids[:, None, :] + np.array(
+        [[0.005, 0, 0], [-0.005, 0, 0], [0, 0.005, 0], [0, -0.005, 0]]
+    )
     level, _ = hmv.locate(torch.tensor(probes.reshape(-1, 3), dtype=torch.float32))
     assert bool((level.reshape(-1, 4) < 0).any(dim=1).all())
 
 
 def _slow_owner_color(hmv, field, p):
     """Brute force: scan all voxels, dense first, closed cubes; decoder colour of the first owner."""
-    for level, keys, verts, edge in (
-        (1, hmv.dense_keys, hmv.dense_vertices, hmv.dense_size),
-        (0, hmv.sparse_keys, hmv.sparse_vertices, hmv.voxel_size),
+    for keys, verts, edge in (
+        (hmv.dense_keys, hmv.dense_vertices, hmv.dense_size),
+        (hmv.sparse_keys, hmv.sparse_vertices, hmv.voxel_size),
     ):
         for k, ids in zip(keys.tolist(), verts, strict=True):
             uvw = p / edge - np.array(k)
             if (uvw >= -1e-6).all() and (uvw <= 1 + 1e-6).all():
-                f = interpolate(field.feat.detach(), ids[None], torch.tensor(uvw.clip(0, 1))[None].float())
+                f = interpolate(
+                    field.feat.detach(), ids[None], torch.tensor(uvw.clip(0, 1))[None].float()
+                )
                 return field.decoder(f)[0].detach().numpy()
     raise AssertionError(f"vertex {p} outside every voxel")
 
@@ -201,6 +209,15 @@ def test_bad_arguments(plane):
         extract_mesh(hmv, field, spacing=0.03)
     with pytest.raises(ValueError, match="field holds"):
         extract_mesh(hmv, VoxelField(initial_capacity=4))
+
+
+def test_package_exports():
+    import neuv_slam.field
+    import neuv_slam.mesh
+
+    for pkg in (neuv_slam.field, neuv_slam.mesh):
+        for name in pkg.__all__:
+            assert getattr(pkg, name) is not None
 
 
 def test_save_mesh_round_trip(plane, tmp_path):

@@ -48,7 +48,7 @@ def test_activation_closed_forms(activation):
 def test_activations_differ_away_from_corners():
     uvw = torch.full((1, 3), 0.5, dtype=torch.float64)
     ids = torch.arange(8)[None]
-    out = {a: float(_field(a).query_sdf(ids, uvw)) for a in ("post", "pre", "none")}
+    out = {a: float(_field(a).query_sdf(ids, uvw).detach()) for a in ("post", "pre", "none")}
     assert len({round(v, 9) for v in out.values()}) == 3
 
 
@@ -91,7 +91,7 @@ def test_set_sdf_reproduced_at_corners(activation):
     f.set_sdf(torch.tensor([0]), torch.tensor([5.0], dtype=torch.float64))
     assert torch.isfinite(f.sdf_raw).all()
     if activation != "none":
-        assert 0.9999 < float(f.query_sdf(ids[:1], CORNER_OFFSETS[:1].double())) < 1.0
+        assert 0.9999 < float(f.query_sdf(ids[:1], CORNER_OFFSETS[:1].double()).detach()) < 1.0
 
 
 def test_set_sdf_errors():
@@ -123,7 +123,7 @@ def test_ensure_capacity_keeps_values_and_optimizer():
     torch.testing.assert_close(f.sdf_raw[:4].detach(), raw)
     torch.testing.assert_close(f.feat[:4].detach(), feat)
     assert bool((f.sdf_raw[4:] == 0).all())
-    assert 0 < float(f.feat[4:].std()) < 0.05  # new features: small random normal
+    assert 0 < float(f.feat[4:].detach().std()) < 0.05  # new features: small random normal
     held = {id(p) for g in opt.param_groups for p in g["params"]}
     assert id(f.sdf_raw) in held and id(f.feat) in held
     torch.testing.assert_close(opt.state[f.feat]["exp_avg"][:4], avg)
@@ -167,7 +167,9 @@ def test_sdf_from_depth_against_loop_and_closed_form():
     depth[3, 4] = 0.0  # a hole
     c2w = torch.eye(4, dtype=torch.float64)
     # Closed form: on the optical axis the distance to the plane z = 2 is 2 - z.
-    on_axis = torch.tensor([[0.0, 0.0, 1.9], [0.0, 0.0, 2.15], [0.0, 0.0, 0.5]], dtype=torch.float64)
+    on_axis = torch.tensor(
+        [[0.0, 0.0, 1.9], [0.0, 0.0, 2.15], [0.0, 0.0, 0.5]], dtype=torch.float64
+    )
     got = sdf_from_depth(on_axis, depth, fx, fy, cx, cy, c2w, truncation=0.05)
     torch.testing.assert_close(got, torch.tensor([0.1, -0.15, 0.2], dtype=torch.float64))
     # Hole, behind the camera, outside the image: the documented +band default.

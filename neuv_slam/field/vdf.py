@@ -15,7 +15,7 @@ decoding the interpolated feature with a small MLP. Geometry has no network.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 from torch import nn
@@ -23,6 +23,9 @@ from torch import nn
 from neuv_slam.field.interp import interpolate, interpolate_corners
 from neuv_slam.field.storage import grow_parameter, grown_capacity
 from neuv_slam.geometry import invert_pose, transform_points
+
+if TYPE_CHECKING:
+    from neuv_slam.map.hashmv import HashMV
 
 __all__ = ["ColorDecoder", "SdfActivation", "VoxelField", "sdf_from_depth"]
 
@@ -115,8 +118,9 @@ class VoxelField(nn.Module):
         self.feat = grow_parameter(
             self.feat,
             capacity,
-            lambda n, p: self.feat_init_std
-            * torch.randn(n, p.shape[1], device=p.device, dtype=p.dtype),
+            lambda n, p: (
+                self.feat_init_std * torch.randn(n, p.shape[1], device=p.device, dtype=p.dtype)
+            ),
             optimizer,
         )
         return True
@@ -158,26 +162,27 @@ class VoxelField(nn.Module):
         return self.query_sdf(vertex_ids, uvw), self.query_color(vertex_ids, uvw)
 
     def query_points(
-        self, hmv, points: torch.Tensor
+        self, hmv: HashMV, points: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Query world points through the map's ownership rule (dense voxel first, then sparse).
 
         hmv: the ``HashMV`` whose vertex ids index this field; points: (N, 3) world metres.
-        Returns sdf (N,) metres, rgb (N, 3) in [0, 1], valid (N,) bool; points in no allocated voxel
-        are invalid and get sdf 0 and rgb 0 (mask them, they carry no information).
+        Returns, on the field's device, sdf (N,) metres, rgb (N, 3) in [0, 1] and valid (N,) bool; points
+        in no allocated voxel are invalid and get sdf 0 and rgb 0 (mask them, they carry no information).
         """
         level, voxel_id = hmv.locate(points)
+        dev, dtype = self.sdf_raw.device, self.sdf_raw.dtype
         valid = level >= 0
-        sdf = points.new_zeros(points.shape[0], dtype=self.sdf_raw.dtype)
-        rgb = points.new_zeros(points.shape[0], 3, dtype=self.sdf_raw.dtype)
+        sdf = torch.zeros(points.shape[0], device=dev, dtype=dtype)
+        rgb = torch.zeros(points.shape[0], 3, device=dev, dtype=dtype)
         if bool(valid.any()):
-            p, lv, vid = points[valid], level[valid], voxel_id[valid]
-            ids = hmv.voxel_vertex_ids(lv, vid)
-            uvw = hmv.local_coords(p, lv, vid)
+            lv, vid = level[valid], voxel_id[valid]
+            ids = hmv.voxel_vertex_ids(lv, vid).to(dev)
+            uvw = hmv.local_coords(points.to(valid.device)[valid], lv, vid).to(dev)
             s, c = self.query(ids, uvw)
-            sdf = sdf.index_put((valid,), s)
-            rgb = rgb.index_put((valid,), c)
-        return sdf, rgb, valid
+            sdf = sdf.index_put((valid.to(dev),), s)
+            rgb = rgb.index_put((valid.to(dev),), c)
+        return sdf, rgb, valid.to(dev)
 
     def set_sdf(self, vertex_ids: torch.Tensor, sdf: torch.Tensor) -> None:
         """Write vertex SDF values so that the activated field equals ``sdf`` at those vertices.

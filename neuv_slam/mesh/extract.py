@@ -16,11 +16,12 @@ number, and a surface crossing a block border or a sparse/dense border meets its
   mask entry; the tests pin that behaviour down.)
 - **Blocks.** Voxels are grouped into cubic blocks of ``block_voxels`` sparse cells per axis; each block
   is one marching-cubes volume of ``(block_voxels * 2 * dense_edge / h + 1)^3`` samples, so memory is
-  bounded whatever the map size and the only Python loop is over blocks. Block volumes start at block-grid
-  origins, so a vertex on a border between blocks gets bit-identical coordinates from both sides and
-  ``merge_vertices`` welds it.
+  bounded whatever the map size and the only Python loop is over blocks.
+- **Welding.** A vertex on a lattice edge gets its position recomputed in float64 from the edge's two
+  samples and its global integer start, so the copies of a vertex on a block border are bit-identical and
+  ``merge_vertices`` welds them (scikit-image's float32 output would differ by block).
 
-Vertex colours are the decoder's colours at the welded vertices (same ownership rule), as uint8 RGBA.
+Vertex colours are the decoder's colours at the vertices (same ownership rule), as uint8 RGBA.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ _FACE_EPS = 1e-6
 # different edges never coincide (which would make the welded mesh non-manifold) and scikit-image's float32
 # output still shows which coordinate is the fractional one. The surface moves by <= 0.1 mm / |grad s|.
 _ISO_NUDGE = 1e-4
+_OFFSETS = CORNER_OFFSETS.numpy()
 
 
 def _block_grids(hmv: HashMV, block_key: torch.Tensor, block_voxels: int) -> list[torch.Tensor]:
@@ -76,19 +78,27 @@ def _owner(
     level = torch.full((q.shape[0],), -1, dtype=torch.int64, device=q.device)
     vid = torch.full_like(level, -1)
     uvw = torch.zeros_like(q)
+    offsets = CORNER_OFFSETS.to(q.device)
     for lv, grid, cells in ((1, grids[0], n_dense), (0, grids[1], 2 * n_dense)):
-        t = q / cells
+        idx = torch.nonzero(level < 0).squeeze(1)
+        t = q[idx] / cells
         base = torch.floor(t + _FACE_EPS).to(torch.int64)
         on_face = (t - torch.round(t)).abs() < _FACE_EPS
-        for o in CORNER_OFFSETS.to(q.device):
-            todo = (level < 0) & (on_face | (o == 0)).all(dim=1)
-            key = base - o
-            k = (key + 1).clamp(0, grid.shape[0] - 1)  # + 1: the halo; the clamp only guards todo=False
-            found = torch.where(todo, grid[k[:, 0], k[:, 1], k[:, 2]], -1)
+        for i, o in enumerate(offsets):
+            # Offset o asks the neighbour across the faces where o is 1: only points on those faces.
+            sel = torch.nonzero((on_face | (o == 0)).all(dim=1)).squeeze(1) if i else None
+            ii, tt, key = (idx, t, base - o) if sel is None else (idx[sel], t[sel], base[sel] - o)
+            k = key + 1  # the grids' halo
+            found = grid[k[:, 0], k[:, 1], k[:, 2]]
             hit = found >= 0
-            level = torch.where(hit, lv, level)
-            vid = torch.where(hit, found, vid)
-            uvw = torch.where(hit[:, None], (t - key).clamp(0.0, 1.0), uvw)
+            level[ii[hit]] = lv
+            vid[ii[hit]] = found[hit]
+            uvw[ii[hit]] = (tt[hit] - key[hit]).clamp(0.0, 1.0)
+            # Drop resolved points; from here on only points on some face can still be resolved.
+            left = level[idx] < 0
+            if i == 0:
+                left &= on_face.any(dim=1)
+            idx, t, base, on_face = idx[left], t[left], base[left], on_face[left]
     return level, vid, uvw
 
 
@@ -119,41 +129,45 @@ def _dilate_to_points(cells: np.ndarray) -> np.ndarray:
     """(C, C, C) cell mask -> (C+1, C+1, C+1) mask of the points that are corners of a True cell."""
     c = cells.shape[0]
     pts = np.zeros((c + 1,) * 3, dtype=bool)
-    for ox, oy, oz in CORNER_OFFSETS.numpy():
+    for ox, oy, oz in _OFFSETS:
         pts[ox : ox + c, oy : oy + c, oz : oz + c] |= cells
     return pts
 
 
 def _has_crossing(vol: np.ndarray, cells: np.ndarray) -> bool:
     """Whether any masked cell has corner values of both signs (else marching cubes finds nothing)."""
-    c = cells.shape[0]
-    views = [vol[ox : ox + c, oy : oy + c, oz : oz + c] for ox, oy, oz in CORNER_OFFSETS.numpy()]
-    lo = np.minimum.reduce(views)
-    hi = np.maximum.reduce(views)
-    return bool((cells & (lo < 0) & (hi > 0)).any())
+    idx = np.argwhere(cells)
+    positive = np.stack(
+        [vol[idx[:, 0] + ox, idx[:, 1] + oy, idx[:, 2] + oz] > 0 for ox, oy, oz in _OFFSETS], axis=1
+    )
+    return bool((positive.any(axis=1) & ~positive.all(axis=1)).any())
 
 
 def _refine_on_edges(v: np.ndarray, vol: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Float64 global lattice positions of marching-cubes vertices, recomputed from the volume.
+    """Float64 global lattice positions of marching-cubes vertices, edge vertices recomputed exactly.
 
-    v: (M, 3) float32 vertices in block lattice units as scikit-image returns them: each lies on a lattice
-    edge, two coordinates exact integers; vol: the block's samples; origin: (3,) int64 global index of the
-    block's first point. The fraction along the edge is recomputed in float64 from the edge's two samples,
-    lower index first, and added to the edge's global integer start, so a vertex gets the same bits from
-    every block that holds its edge (float32, or adding the origin last, would depend on the block).
+    v: (M, 3) float32 vertices in block lattice units as scikit-image returns them; vol: the block's
+    samples; origin: (3,) int64 global index of the block's first point. A vertex on a lattice edge (two
+    coordinates exact integers) gets its fraction recomputed in float64 from the edge's two samples,
+    lower index first, added to the edge's global integer start: the same bits from every block that holds
+    the edge (float32, or adding the origin last, would depend on the block). Lewiner's extra vertices
+    inside a cube (ambiguous cases) are never shared between blocks and keep scikit-image's position.
     """
     frac = np.abs(v - np.round(v))
-    assert ((frac > 0).sum(axis=1) == 1).all(), "marching-cubes vertex not strictly inside one edge"
-    axis = np.argmax(frac, axis=1)
-    rows = np.arange(v.shape[0])
-    lo = np.round(v).astype(np.int64)
-    lo[rows, axis] = np.floor(v[rows, axis]).astype(np.int64)
+    n_frac = (frac > 0).sum(axis=1)
+    assert (n_frac > 0).all(), "marching-cubes vertex on a lattice point (iso nudge failed)"
+    out = v.astype(np.float64) + origin
+    e = np.nonzero(n_frac == 1)[0]
+    axis = np.argmax(frac[e], axis=1)
+    lo = np.round(v[e]).astype(np.int64)
+    lo[np.arange(e.size), axis] = np.floor(v[e, axis]).astype(np.int64)
     hi = lo.copy()
-    hi[rows, axis] += 1
+    hi[np.arange(e.size), axis] += 1
     s0 = vol[lo[:, 0], lo[:, 1], lo[:, 2]]
     s1 = vol[hi[:, 0], hi[:, 1], hi[:, 2]]
-    out = (lo + origin).astype(np.float64)
-    out[rows, axis] += s0 / (s0 - s1)
+    exact = (lo + origin).astype(np.float64)
+    exact[np.arange(e.size), axis] += s0 / (s0 - s1)
+    out[e] = exact
     return out
 
 
@@ -175,13 +189,13 @@ def extract_mesh(
 
     hmv: the map; field: its VDF (vertex ids of ``hmv`` index ``field``); spacing: lattice step in
     metres, must divide the dense voxel edge (``hmv.dense_size``); with_color: attach decoder colours;
-    block_voxels: block edge in sparse voxels (memory per block ~ (block_voxels * 2 * dense / spacing)^3
-    float64 samples).
+    block_voxels: block edge in sparse voxels; a block holds (block_voxels * 2 * dense / spacing + 1)^3
+    float64 samples (default 8: 4 MB at 2 cm, 33 MB at 1 cm).
     Returns a ``trimesh.Trimesh`` with vertices in world metres (float64), faces oriented by scikit-image
     (normals towards positive SDF), duplicate vertices welded; with colour, ``visual.vertex_colors``
     is (V, 4) uint8. An empty map, or a field with no zero crossing, gives an empty mesh.
     """
-    n_dense = int(round(hmv.dense_size / spacing))
+    n_dense = round(hmv.dense_size / spacing)
     if n_dense < 1 or abs(n_dense * spacing - hmv.dense_size) > 1e-6 * hmv.dense_size:
         raise ValueError(
             f"extract_mesh: spacing {spacing} m must divide the dense voxel edge {hmv.dense_size} m"
@@ -225,7 +239,7 @@ def extract_mesh(
         rgb = np.round(np.concatenate(colors) * 255).clip(0, 255)
         alpha = np.full((rgb.shape[0], 1), 255.0)
         mesh.visual.vertex_colors = np.concatenate([rgb, alpha], axis=1).astype(np.uint8)
-    # Duplicates are the vertices on block borders, bit-identical from both sides (block-grid origins).
+    # Duplicates are the vertices on block borders, bit-identical from both sides (_refine_on_edges).
     mesh.merge_vertices()
     return mesh
 

@@ -84,7 +84,7 @@ def plot_trajectory(path: Path, traj: Trajectory, size: int = 640) -> None:
     cv2.putText(img, "estimate", (10, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 220), 1)
     cv2.putText(
         img,
-        f"x-y, {1 / scale * 100:.1f} cm/px",
+        f"x-y plane, {100 / scale:.3g} cm per pixel",
         (10, size - 10),
         cv2.FONT_HERSHEY_SIMPLEX,
         0.45,

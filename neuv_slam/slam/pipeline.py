@@ -8,6 +8,7 @@ state is in the checkpoint).
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import time
@@ -31,10 +32,21 @@ from neuv_slam.slam.outputs import (
 )
 from neuv_slam.slam.system import SlamSystem, Trajectory
 
-__all__ = ["CHECKPOINT", "Interrupted", "run_slam", "write_run_outputs"]
+__all__ = ["CHECKPOINT", "Interrupted", "is_complete", "run_slam", "write_run_outputs"]
 
 CHECKPOINT = "checkpoint.pt"
 log = logging.getLogger("neuv_slam")
+
+
+def is_complete(out_dir: Path) -> bool:
+    """Whether the run folder holds a finished run (metrics.json with "complete": true)."""
+    path = Path(out_dir) / "metrics.json"
+    if not path.is_file():
+        return False
+    try:
+        return json.loads(path.read_text()).get("complete") is True
+    except json.JSONDecodeError:
+        return False
 
 
 class Interrupted(RuntimeError):

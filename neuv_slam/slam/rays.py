@@ -73,12 +73,15 @@ def frame_to_device(
 def sample_pixels(
     valid: torch.Tensor, n: int, border: int, generator: torch.Generator | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """n pixels drawn uniformly (with replacement) among valid pixels at least `border` px from the edge.
+    """n pixels drawn uniformly (with replacement) among valid pixels at least `border` px from the edge
+    (border capped at a quarter of the image's smaller side).
 
     valid: (H, W) bool. Returns u (n,), v (n,) int64 column and row.
     """
     h, w = valid.shape
     mask = valid.clone()
+    # A border meant for VGA-sized frames would swallow a thumbnail: cap it at a quarter of the side.
+    border = min(border, min(h, w) // 4)
     if border > 0:
         mask[:border] = False
         mask[h - border :] = False

@@ -62,7 +62,7 @@ class Tracker:
                 loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
                 if rr.kept.numel() == 0:
                     raise RuntimeError(f"frame {frame.index}: no ray hits the map while tracking")
-                value = float(loss)
+                value = float(loss.detach())
                 if value < best_loss:
                     best_loss, best = value, c2w.detach().clone()
                 opt.zero_grad(set_to_none=True)
