@@ -33,6 +33,9 @@ render:
   truncation: 0.05
   max_samples: 96
   max_depth: 10.0
+  sharpness: 0.0          # 0 = truncation, as the paper's o_i
+  surface_band: 1.0       # x truncation around the first surface crossing
+  near_margin: 0.0        # training rays from the camera (the paper)
 
 loss:
   rgb: 0.5
@@ -53,6 +56,7 @@ mapping:
   iters: 15
   rays: 2048
   lr_field: 0.005
+  lr_feature: 0.005
   lr_decoder: 0.005
   lr_pose: 0.001
   first_iters: 100
@@ -62,6 +66,7 @@ mapping:
   keyframe_interval: 10
   keyframe_overlap: 0.7
   refine_poses: true
+  keyframe_pixel_fraction: 0.05
 
 slam:
   mode: sequential

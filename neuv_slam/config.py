@@ -127,12 +127,13 @@ class RenderConfig:
     truncation: float = 0.05  # SDF truncation distance, metres
     max_samples: int = 96  # samples per ray at most
     max_depth: float = 10.0  # far bound where depth is unknown, metres
-    sharpness: float = (
-        0.0  # sigma of the weight sigm(s/sigma) sigm(-s/sigma), metres (0 = truncation)
-    )
-    surface_band: float = (
-        0.0  # only samples within this of the first surface are weighted, m (0 = all)
-    )
+    # sigma of the render weight sigm(s/sigma) sigm(-s/sigma), metres (0 = truncation, the paper's)
+    sharpness: float = 0.0
+    # weight only samples within this many truncations of the first surface crossing (0 = all):
+    # the paper's exclusion of points between the surface and the camera
+    surface_band: float = 1.0
+    # training rays (known depth) start this many metres in front of the observed surface (0 = camera)
+    near_margin: float = 0.0
 
 
 @dataclass
@@ -159,7 +160,8 @@ class TrackingConfig:
 class MappingConfig:
     iters: int = 15  # optimisation iterations per mapping step
     rays: int = 2048  # rays sampled per iteration over the window
-    lr_field: float = 0.005  # Adam learning rate of the voxel SDF and features
+    lr_field: float = 0.005  # Adam learning rate of the voxel SDF values
+    lr_feature: float = 0.005  # Adam learning rate of the voxel colour features
     lr_decoder: float = 0.005  # Adam learning rate of the colour decoder
     lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
     first_iters: int = 100  # iterations on the first frame

@@ -50,7 +50,8 @@ def interpolate_corners(corners: torch.Tensor, uvw: torch.Tensor) -> torch.Tenso
             "disagree on N"
         )
     w = trilinear_weights(uvw).to(corners.dtype)
-    return torch.einsum("nk,nkc->nc", w, corners)
+    # Multiply-and-sum: einsum lowers this to a batched matmul of tiny matrices, 2-3x slower on CPU.
+    return (w.unsqueeze(-1) * corners).sum(1)
 
 
 def interpolate(values: torch.Tensor, vertex_ids: torch.Tensor, uvw: torch.Tensor) -> torch.Tensor:

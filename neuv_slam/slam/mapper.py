@@ -89,7 +89,8 @@ class Mapper:
         f = self.nmap.field
         return torch.optim.Adam(
             [
-                {"params": [f.sdf_raw, f.feat], "lr": self.cfg.lr_field},
+                {"params": [f.sdf_raw], "lr": self.cfg.lr_field},
+                {"params": [f.feat], "lr": self.cfg.lr_feature},
                 {"params": list(f.decoder.parameters()), "lr": self.cfg.lr_decoder},
             ]
         )

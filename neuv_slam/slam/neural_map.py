@@ -17,7 +17,7 @@ from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, total_loss
 from neuv_slam.render.sampling import RaySamples, sample_rays
-from neuv_slam.render.volume import RenderOut, render_rays
+from neuv_slam.render.volume import RenderOut, first_crossing, render_rays
 from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
@@ -131,13 +131,18 @@ class NeuralMap:
         rays_d: torch.Tensor,
         far: torch.Tensor,
         jitter: torch.Generator | None = None,
+        near: torch.Tensor | None = None,
     ) -> RayRender:
-        """Render rays: rays_o, rays_d (R, 3) world, unit; far: (R,) metres along the ray.
+        """Render rays: rays_o, rays_d (R, 3) world, unit; near, far: (R,) metres along the ray
+        (near defaults to the camera).
 
         Sample positions are recomputed from rays_o + t * rays_d so that gradients reach the pose.
+        With a surface band, colour is decoded only for samples that can carry weight (inside the
+        band around the first crossing): the others have weight 0, and skipping them removes most
+        of the decoder's cost.
         """
         cfg = self.render_cfg
-        near = torch.zeros_like(far)
+        near = torch.zeros_like(far) if near is None else near
         with torch.no_grad():
             samples = sample_rays(
                 self.hmv,
@@ -159,10 +164,20 @@ class NeuralMap:
         vid = samples.voxel_id[valid]
         ids = self.hmv.voxel_vertex_ids(level, vid)
         uvw = self.hmv.local_coords(points, level, vid)
-        s, c = self.field.query(ids, uvw)
-        sdf = t.new_zeros(t.shape).index_put((valid,), s)
-        rgb = t.new_zeros(*t.shape, 3).index_put((valid,), c)
-        band = cfg.surface_band if cfg.surface_band > 0 else None
+        sdf = t.new_zeros(t.shape).index_put((valid,), self.field.query_sdf(ids, uvw))
+        band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
+        colour = valid
+        if band is not None:
+            t_cross, found = first_crossing(sdf, t, valid)
+            half = 0.5 * samples.delta
+            near_band = (t + half >= (t_cross - band)[:, None]) & (
+                t - half <= (t_cross + band)[:, None]
+            )
+            colour = valid & (near_band | ~found[:, None])
+        pick = colour[valid]
+        rgb_valid = t.new_zeros(pick.shape[0], 3)
+        rgb_valid[pick] = self.field.query_color(ids[pick], uvw[pick])
+        rgb = t.new_zeros(*t.shape, 3).index_put((valid,), rgb_valid)
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
         out = render_rays(sdf, rgb, t, valid, sharp, delta=samples.delta, surface_band=band)
         return RayRender(out, samples, sdf, kept)
@@ -170,6 +185,12 @@ class NeuralMap:
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:
         """Far bound of rays with observed distance t_gt (R,): just past the truncation band behind it."""
         return t_gt + 2.0 * self.render_cfg.truncation
+
+    def train_near(self, t_gt: torch.Tensor) -> torch.Tensor:
+        """Near bound of rays with observed distance t_gt (R,): the camera, or `render.near_margin`
+        metres in front of the observation (fewer free-space samples; faster, less carving)."""
+        margin = self.render_cfg.near_margin
+        return (t_gt - margin).clamp_min(0.0) if margin > 0 else torch.zeros_like(t_gt)
 
     def ray_loss(
         self,
@@ -184,7 +205,8 @@ class NeuralMap:
         residual of the batch (occlusions, moving objects and depth noise would otherwise dominate).
         Returns the scalar loss, its parts and the render. Rays that hit no voxel do not contribute.
         """
-        rr = self.render(rays.rays_o, rays.rays_d, self.train_far(rays.t_gt), jitter)
+        far, near = self.train_far(rays.t_gt), self.train_near(rays.t_gt)
+        rr = self.render(rays.rays_o, rays.rays_d, far, jitter, near)
         k = rr.kept
         t_gt = rays.t_gt[k]
         mask = torch.ones_like(t_gt, dtype=torch.bool)

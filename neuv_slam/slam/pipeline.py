@@ -104,6 +104,33 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
     return psnrs
 
 
+class _Convergence:
+    """The convergence experiment: every `eval.convergence_every_s` seconds of run time, render the
+    first frame's view (at its GT pose where known, so tracking error does not enter) and record its
+    PSNR against the input image, into convergence.json as [{"wall_s", "psnr", "frame"}]."""
+
+    def __init__(self, cfg: Config, dataset: RGBDDataset, out_dir: Path) -> None:
+        self.every = cfg.eval.convergence_every_s
+        self.next = self.every
+        self.frame = dataset[0]
+        self.path = out_dir / "convergence.json"
+        self.points: list[dict] = []
+
+    def maybe_render(self, system: SlamSystem, wall_s: float) -> float:
+        """Render if a checkpoint time has passed; returns the seconds it took."""
+        if wall_s < self.next:
+            return 0.0
+        t0 = time.perf_counter()
+        pose = self.frame.c2w_gt if self.frame.c2w_gt is not None else system.traj.c2w[0]
+        rgb, _ = system.nmap.render_image(torch.as_tensor(pose), self.frame.intrinsics)
+        value = float(psnr(rgb.cpu(), torch.as_tensor(self.frame.rgb)))
+        self.points.append({"wall_s": wall_s, "psnr": value, "frame": self.frame.index})
+        self.path.write_text(json.dumps(self.points, indent=1) + "\n")
+        while self.next <= wall_s:
+            self.next += self.every
+        return time.perf_counter() - t0
+
+
 def write_run_outputs(
     system: SlamSystem,
     dataset: RGBDDataset,
@@ -175,6 +202,8 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
         wall_before = float(state.get("wall_s", 0.0))
     start = system.frames_done
     t0 = time.perf_counter()
+    paused = 0.0  # seconds spent on convergence renders, excluded from the run's time
+    convergence = _Convergence(cfg, dataset, out_dir) if cfg.eval.convergence_every_s > 0 else None
     interrupted = False
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
     with _StopFlag() as stop:
@@ -187,7 +216,11 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
                 system.nmap.hmv.num_dense,
                 len(system.mapper.keyframes),
             )
-            post = {"fps": f"{(i + 1 - start) / (time.perf_counter() - t0):.2f}"}
+            if convergence is not None:
+                paused += convergence.maybe_render(
+                    system, wall_before + time.perf_counter() - t0 - paused
+                )
+            post = {"fps": f"{(i + 1 - start) / (time.perf_counter() - t0 - paused):.2f}"}
             if i % 10 == 9:
                 a = trajectory_metrics(system.traj)
                 if a is not None:
@@ -198,7 +231,7 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
                 interrupted = True
                 break
     bar.close()
-    wall_s = wall_before + time.perf_counter() - t0
+    wall_s = wall_before + time.perf_counter() - t0 - paused
     complete = not interrupted
     metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete)
     if interrupted:
