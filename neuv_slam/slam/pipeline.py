@@ -139,7 +139,11 @@ def write_run_outputs(
     wall_s: float,
     complete: bool,
 ) -> dict:
-    """Everything of the run-folder contract; metrics.json gets "complete": true only when finished."""
+    """Everything of the run-folder contract; metrics.json gets "complete": true only when finished.
+
+    Reconstruction and full rendering metrics (culling, LPIPS, every k-th frame) are
+    scripts/eval_run.py's job: they need the GT mesh and take minutes.
+    """
     write_trajectories(out_dir, system.traj)
     plot_trajectory(out_dir / "plots" / "trajectory.png", system.traj)
     if cfg.output.save_checkpoint or not complete:
@@ -169,22 +173,8 @@ def write_run_outputs(
     if ate is not None:
         metrics["ate"] = ate
     metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
-    gt_mesh = cfg.eval.gt_mesh or getattr(dataset, "mesh_path", None)
-    if gt_mesh:
-        metrics["reconstruction"] = _reconstruction(mesh, gt_mesh, system, dataset)
     metrics["complete"] = complete
     return merge_metrics(out_dir, metrics)
-
-
-def _reconstruction(mesh, gt_mesh_path, system: SlamSystem, dataset: RGBDDataset) -> dict:
-    import trimesh
-
-    from neuv_slam.eval.reconstruction import reconstruction_metrics
-
-    gt = trimesh.load(str(gt_mesh_path), force="mesh")
-    if len(mesh.faces) == 0:
-        return {"error": "empty reconstruction"}
-    return reconstruction_metrics(mesh, gt)
 
 
 def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = False) -> dict:
