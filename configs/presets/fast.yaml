@@ -1,4 +1,5 @@
-# Placeholder speed preset (--preset fast); the SLAM pipeline's owner tunes these numbers.
+# Speed preset for CPU (--preset fast): fewer rays and iterations, mapping every 2nd frame, training rays
+# sampled only near the observed surface. Measured figures: README "Presets".
 tracking:
   iters: 10
   rays: 512
@@ -6,3 +7,9 @@ mapping:
   iters: 5
   rays: 1024
   every: 2
+  first_iters: 30
+map:
+  point_stride: 8
+render:
+  near_margin: 0.15
+  max_samples: 48

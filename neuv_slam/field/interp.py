@@ -69,4 +69,8 @@ def interpolate(values: torch.Tensor, vertex_ids: torch.Tensor, uvw: torch.Tenso
             f"interpolate: vertex_ids must be (N, 8) int64, got shape {tuple(vertex_ids.shape)} "
             f"dtype {vertex_ids.dtype}"
         )
-    return interpolate_corners(values[vertex_ids], uvw)
+    # index_select's backward is a plain index_add, faster on CPU than advanced indexing's.
+    corners = values.index_select(0, vertex_ids.reshape(-1)).reshape(
+        *vertex_ids.shape, values.shape[1]
+    )
+    return interpolate_corners(corners, uvw)

@@ -146,7 +146,10 @@ class VoxelField(nn.Module):
         self._check_query(vertex_ids, uvw)
         uvw = uvw.to(self.sdf_raw.dtype)
         if self.activation == "pre":
-            return interpolate_corners(torch.tanh(self.sdf_raw[vertex_ids]), uvw)[:, 0]
+            return interpolate_corners(
+                torch.tanh(self.sdf_raw.index_select(0, vertex_ids.reshape(-1)).reshape(-1, 8, 1)),
+                uvw,
+            )[:, 0]
         s = interpolate(self.sdf_raw, vertex_ids, uvw)[:, 0]
         return torch.tanh(s) if self.activation == "post" else s
 
