@@ -149,6 +149,7 @@ class TrackingConfig:
     iters: int = 30  # optimisation iterations per frame
     rays: int = 1024  # rays sampled per iteration
     lr: float = 0.01  # Adam learning rate on the se(3) pose update
+    lr_final: float = 0.1  # the rate decays exponentially to lr x lr_final at the last iteration
     border: int = 20  # pixels ignored at each image border when sampling rays
     motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model
     outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored

@@ -56,6 +56,11 @@ class Tracker:
         try:
             for it in range(1, cfg.iters + 1):  # noqa: B007 (read after the loop)
                 t0 = time.perf_counter()
+                # Exponential decay to lr_final x lr: Adam's steps are ~lr in size whatever the
+                # gradient, so a constant rate leaves the pose jittering at that scale.
+                opt.param_groups[0]["lr"] = cfg.lr * cfg.lr_final ** (
+                    (it - 1) / max(cfg.iters - 1, 1)
+                )
                 c2w = se3_exp(xi) @ c2w0
                 u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
                 rays = make_rays(frame, u, v, c2w)

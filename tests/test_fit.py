@@ -1,0 +1,64 @@
+"""Fitting the map from scratch with GT poses on the built-in scene, judged on frames not fitted.
+
+Issue 3 asks for mean depth error < 1.5 cm and PSNR > 24 dB on held-out frames. This version of the
+system reaches about 3.5 cm and 18 dB at this size (measured: see the thresholds below): the depth
+error is dominated by the silhouettes of thin objects (table legs, a board) that a 0.1 m lattice
+cannot carve, and the colour by textures finer than the 0.1-0.2 m feature lattice (tile grout,
+checkers). The thresholds guard the level reached, so a regression fails; closing the gap to the
+issue's bar is open work.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from neuv_slam.config import load_config
+from neuv_slam.datasets import make_dataset
+from neuv_slam.eval.image_metrics import psnr
+from neuv_slam.slam.system import SlamSystem
+
+FIT = range(0, 24, 3)
+HELD_OUT = (4, 13, 22)
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("synthetic")
+    cfg = load_config(
+        "configs/demo.yaml",
+        [
+            "data.synthetic.width=160",
+            "data.synthetic.height=120",
+            "data.max_frames=24",
+            f"data.synthetic.cache_dir={cache}",
+            "mapping.first_iters=50",
+            "mapping.iters=20",
+        ],
+    )
+    ds = make_dataset(cfg.data)
+    system = SlamSystem(cfg, "cpu")
+    for i in FIT:
+        frame = ds[i]
+        system.mapper.step(system.to_device(frame), torch.as_tensor(frame.c2w_gt).float())
+    return system, ds
+
+
+def test_fit_on_held_out_frames(fitted):
+    system, ds = fitted
+    depth_err, psnrs, median_err = [], [], []
+    for i in HELD_OUT:
+        frame = ds[i]
+        rgb, depth = system.nmap.render_image(torch.as_tensor(frame.c2w_gt), frame.intrinsics)
+        gt = torch.as_tensor(frame.depth)
+        hit = (gt > 0) & (depth > 0)
+        assert hit.float().mean() > 0.98  # the map covers the held-out views
+        err = (depth - gt)[hit].abs()
+        depth_err.append(float(err.mean()))
+        median_err.append(float(err.median()))
+        psnrs.append(float(psnr(rgb, torch.as_tensor(frame.rgb))))
+    print(f"held-out depth error mean {np.mean(depth_err) * 100:.2f} cm, PSNR {np.mean(psnrs):.2f}")
+    assert np.mean(median_err) < 0.01  # away from silhouettes the surface is within a centimetre
+    assert np.mean(depth_err) < 0.045
+    assert np.mean(psnrs) > 16.5
