@@ -211,6 +211,10 @@ def eval_reconstruction(
         if lazy.cfg.data.dataset != "synthetic":  # the one dataset that ships its GT mesh
             return None
         gt_mesh_path = lazy.dataset.mesh_path
+    if not args.gt_mesh and not Path(gt_mesh_path).is_file():
+        # The config's default GT mesh location (e.g. Replica's culled meshes) is not there: the run
+        # is still evaluated, without reconstruction metrics, and says why.
+        return {"unavailable": f"GT mesh not found: {gt_mesh_path} (give --gt-mesh)"}
     for path in (run_dir / "mesh.ply", Path(gt_mesh_path)):
         if not path.is_file():
             raise ValueError(f"reconstruction: mesh not found: {path}")
@@ -474,7 +478,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "rmse_cm" in ate_
         else f"{args.run_dir}: ATE {ate_['reason']}"
     )
-    if "reconstruction" in out:
+    if "reconstruction" in out and "unavailable" in out["reconstruction"]:
+        print(f"  reconstruction: {out['reconstruction']['unavailable']}")
+    elif "reconstruction" in out:
         r = out["reconstruction"]
         print(
             f"  Acc {r['acc_cm']:.2f} cm  Comp {r['comp_cm']:.2f} cm  "

@@ -252,7 +252,7 @@ class NeuralMap:
             far = torch.full((o.shape[0],), far_value, device=self.device)
             rr = self.render(o, d, far)
             idx = rr.kept + s
-            hit = rr.out.weight_sum > 1e-6
+            hit = rr.out.ok
             rgb[idx[hit]] = rr.out.color[hit]
             depth[idx[hit]] = rr.out.depth[hit] * z[rr.kept[hit]]
         return rgb.reshape(k.height, k.width, 3), depth.reshape(k.height, k.width)
