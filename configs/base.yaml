@@ -57,8 +57,8 @@ mapping:
   iters: 15
   rays: 2048
   lr_field: 0.005
-  lr_feature: 0.005
-  lr_decoder: 0.005
+  lr_feature: 0.02
+  lr_decoder: 0.01
   lr_pose: 0.001
   first_iters: 100
   every: 1

@@ -162,8 +162,8 @@ class MappingConfig:
     iters: int = 15  # optimisation iterations per mapping step
     rays: int = 2048  # rays sampled per iteration over the window
     lr_field: float = 0.005  # Adam learning rate of the voxel SDF values
-    lr_feature: float = 0.005  # Adam learning rate of the voxel colour features
-    lr_decoder: float = 0.005  # Adam learning rate of the colour decoder
+    lr_feature: float = 0.02  # Adam learning rate of the voxel colour features
+    lr_decoder: float = 0.01  # Adam learning rate of the colour decoder
     lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
     first_iters: int = 100  # iterations on the first frame
     every: int = 1  # map every n-th tracked frame

@@ -7,7 +7,7 @@ mapping:
   iters: 5
   rays: 1024
   every: 2
-  first_iters: 30
+  first_iters: 100
 map:
   point_stride: 8
 render:

@@ -33,9 +33,9 @@ def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) ->
 class Tracker:
     """Adam on a left-multiplied se(3) update of the initial pose, map frozen.
 
-    Each iteration draws fresh rays among valid-depth pixels away from the border, drops rays whose
-    depth residual exceeds outlier_factor x the median residual (occlusions, moving objects and depth
-    noise otherwise pull the pose), and keeps the lowest-loss pose.
+    The rays are drawn once per frame among valid-depth pixels away from the border; each iteration
+    drops the rays whose depth residual exceeds outlier_factor x the median residual (occlusions,
+    moving objects and depth noise otherwise pull the pose), and the lowest-loss pose is kept.
     """
 
     def __init__(self, cfg: TrackingConfig, loss: LossConfig, seed: int) -> None:
@@ -51,6 +51,9 @@ class Tracker:
         best_loss, best = float("inf"), c2w0.clone()
         iter_ms: list[float] = []
         it = 0
+        # One pixel set for all iterations: the losses of different iterations are then comparable,
+        # so "lowest loss" picks the best pose rather than the luckiest draw of rays.
+        u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
         for p in nmap.field.parameters():
             p.requires_grad_(False)
         try:
@@ -62,7 +65,6 @@ class Tracker:
                     (it - 1) / max(cfg.iters - 1, 1)
                 )
                 c2w = se3_exp(xi) @ c2w0
-                u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
                 rays = make_rays(frame, u, v, c2w)
                 loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
                 if rr.kept.numel() == 0:
