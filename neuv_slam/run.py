@@ -123,6 +123,8 @@ def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
         config_path = Path(args.config) if args.config else out_dir / CONFIG_FILE
         if not (out_dir / CONFIG_FILE).is_file():
             raise ConfigError(f"--resume {out_dir}: no {CONFIG_FILE} there (not a run folder)")
+        if not (out_dir / "checkpoint.pt").is_file():
+            raise ConfigError(f"--resume {out_dir}: no checkpoint.pt there (nothing to continue)")
         if is_complete(out_dir):
             raise ConfigError(f"--resume {out_dir}: that run already finished (metrics.json)")
     elif args.config:

@@ -117,6 +117,9 @@ def first_crossing(
     Returns (t_cross (R,) metres along the ray, 0 where none; found (R,) bool). Not differentiable.
     """
     with torch.no_grad():
+        if sdf.shape[1] < 2:  # no ray with two samples (e.g. none hit the map): no crossing
+            zeros = sdf.new_zeros(sdf.shape[0])
+            return zeros, torch.zeros_like(zeros, dtype=torch.bool)
         s = sdf.detach()
         change = valid[:, 1:] & valid[:, :-1] & (s[:, :-1] > 0) & (s[:, 1:] <= 0)
         found = change.any(dim=1)

@@ -2,7 +2,8 @@
 
 Processes. The parent starts a tracker and a mapper with the spawn start method (fork is unsafe with
 CUDA and with torch's thread pools) and only supervises: it relays their progress to log.txt and the
-progress bar, and writes the run folder from the state the mapper hands back at the end.
+progress bar, and writes the run folder from the state the mapper hands back at the end. The
+children's code is in neuv_slam/slam/mp_workers.py.
 
 Sharing. The mapper owns the map. After each mapping step it publishes a snapshot (a clone of the
 hashMV arrays and VDF parameters) with a version number on a queue; torch.multiprocessing moves the
@@ -45,33 +46,32 @@ import logging
 import os
 import queue
 import signal
-import sys
 import threading
 import time
-import traceback
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 import torch.multiprocessing as mp
 from tqdm import tqdm
 
 from neuv_slam.config import Config, ConfigError
-from neuv_slam.datasets import make_dataset
 from neuv_slam.datasets.base import RGBDDataset
-from neuv_slam.slam.system import SlamSystem, initial_pose
-from neuv_slam.slam.tracker import predict_pose
+from neuv_slam.slam.mp_workers import (
+    FAIL_ENV,
+    FAIL_KIND_ENV,
+    POLL_S,
+    Link,
+    child_main,
+    map_loop,
+    track_loop,
+)
+from neuv_slam.slam.system import SlamSystem
 
 __all__ = ["FAIL_ENV", "FAIL_KIND_ENV", "ProcessFailed", "run_multiprocess", "split_threads"]
 
-FAIL_ENV = {"mapper": "NEUV_SLAM_FAIL_MAPPER_AT", "tracker": "NEUV_SLAM_FAIL_TRACKER_AT"}
-FAIL_KIND_ENV = "NEUV_SLAM_FAIL_KIND"
-_POLL_S = 0.05
 _GRACE_S = 3.0  # for a dying child's traceback to arrive, and for a child to leave when told
 _STOP_S = 600.0  # at most this long for the mapper to finish its frame after Ctrl-C
-_MAX_TB = 20000  # characters of a traceback sent to the parent (a pipe holds 64 KiB)
 log = logging.getLogger("neuv_slam")
 
 
@@ -83,208 +83,6 @@ def split_threads(total: int) -> tuple[int, int]:
     """Torch intra-op threads (tracker, mapper) from a budget of `total`; the mapper does more work."""
     tracker = max(1, total // 2)
     return tracker, max(1, total - tracker)
-
-
-@dataclass
-class _Link:
-    """What the children share with the parent and with each other."""
-
-    events: Any  # child -> parent: ("tracked" | "mapped" | "result" | "error", ...)
-    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms"}, then None
-    maps: Any  # mapper -> tracker: map snapshots {"version", "upto", "nmap", ...}
-    progress: Any  # mp.Array("q", 2): (last frame the mapper finished, map version after it)
-    stop: Any  # Ctrl-C: finish the current frame, hand over the state
-    abort: Any  # the other process failed: leave now
-    parent_pid: int
-
-    def leaving(self) -> bool:
-        return self.abort.is_set() or os.getppid() != self.parent_pid
-
-
-class _Leave(Exception):
-    """Raised inside a child to leave quietly (abort, or the parent is gone)."""
-
-
-def _fail_at(role: str) -> int | None:
-    text = os.environ.get(FAIL_ENV[role])
-    if text is None:
-        return None
-    try:
-        return int(text)
-    except ValueError:
-        raise ValueError(f"{FAIL_ENV[role]}={text!r}: expected a frame index") from None
-
-
-def _maybe_fail(role: str, fail_at: int | None, index: int) -> None:
-    if fail_at != index:
-        return
-    when = f"{time.time():.3f}"
-    print(f"neuv_slam: injected {role} failure at frame {index}, unix time {when}", file=sys.stderr)
-    if os.environ.get(FAIL_KIND_ENV, "raise") == "kill":
-        os.kill(os.getpid(), signal.SIGKILL)
-    raise RuntimeError(f"{role} failure injected at frame {index} ({FAIL_ENV[role]}) at {when}")
-
-
-def _child(role: str, body, threads: int, link: _Link, *args) -> None:
-    """Process entry point: run `body`, report any exception to the parent, exit accordingly."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(threads)
-    try:
-        body(link, *args)
-    except _Leave:
-        os._exit(0)
-    except BaseException:
-        if link.stop.is_set() and role == "tracker":
-            os._exit(0)  # after Ctrl-C the tracker's work is discarded anyway
-        link.events.put(("error", role, traceback.format_exc()[-_MAX_TB:]))
-        link.events.close()
-        link.events.join_thread()  # the traceback must be in the pipe before the process ends
-        os._exit(1)
-
-
-# -- tracker -------------------------------------------------------------------------------------
-
-
-class _MapView:
-    """The tracker's copy of the map: the newest snapshot received so far."""
-
-    def __init__(self, system: SlamSystem, link: _Link) -> None:
-        self.system = system
-        self.link = link
-        self.version = -1
-        self.first: dict | None = None
-
-    def refresh(self, block: bool) -> None:
-        snap = None
-        try:
-            snap = self.link.maps.get(timeout=_POLL_S) if block else self.link.maps.get_nowait()
-            while True:
-                snap = self.link.maps.get_nowait()
-        except queue.Empty:
-            pass
-        if snap is not None and snap["version"] > self.version:
-            self.system.nmap.load_state_dict(snap["nmap"])
-            self.version = snap["version"]
-        if snap is not None and "start" in snap:
-            self.first = snap  # version 0 says where to start
-
-    def wait_for(self, version: int) -> None:
-        while self.version < version:
-            if self.link.leaving() or self.link.stop.is_set():
-                raise _Leave
-            self.refresh(block=True)
-
-
-def _track(link: _Link, cfg: Config, device: str) -> None:
-    dataset = make_dataset(cfg.data)
-    system = SlamSystem(cfg, device)
-    fail_at = _fail_at("tracker")
-    view = _MapView(system, link)
-    view.wait_for(0)
-    start, last, prev = view.first["start"], view.first["last"], view.first["prev"]
-    last = last.to(device)
-    prev = None if prev is None else prev.to(device)
-    for i in range(start, len(dataset)):
-        if link.stop.is_set():
-            break
-        view.refresh(block=False)
-        while True:  # the sync policy
-            with link.progress.get_lock():
-                upto, version = int(link.progress[0]), int(link.progress[1])
-            if i - upto <= cfg.slam.max_lag:
-                break
-            if link.leaving() or link.stop.is_set():
-                raise _Leave
-            view.refresh(block=True)
-        view.wait_for(version)
-        _maybe_fail("tracker", fail_at, i)
-        res = system.tracker.track(
-            system.nmap, system.to_device(dataset[i]), predict_pose(last, prev, cfg.tracking.motion)
-        )
-        prev, last = last, res.c2w
-        link.track.put({"index": i, "c2w": res.c2w.cpu().numpy(), "iter_ms": res.iter_ms})
-        hmv = system.nmap.hmv
-        info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
-        link.events.put(("tracked", info))
-    link.track.put(None)
-    link.track.close()
-    link.track.join_thread()  # the mapper must get every pose and the end marker
-
-
-# -- mapper --------------------------------------------------------------------------------------
-
-
-def _clone(x):
-    if isinstance(x, torch.Tensor):
-        return x.detach().clone()
-    if isinstance(x, dict):
-        return {k: _clone(v) for k, v in x.items()}
-    return x
-
-
-def _record(system: SlamSystem, frame, c2w: torch.Tensor) -> None:
-    """The bookkeeping of SlamSystem.process after a frame, so checkpoints resume in either mode."""
-    system._prev, system._last = system._last, c2w.detach()
-    system.traj.append(frame, c2w, frame.c2w_gt)
-    system.frames_done += 1
-
-
-def _map(link: _Link, cfg: Config, device: str, checkpoint: str | None) -> None:
-    dataset = make_dataset(cfg.data)
-    system = SlamSystem(cfg, device)
-    fail_at = _fail_at("mapper")
-    wall_before = 0.0
-    if checkpoint:
-        state = torch.load(checkpoint, weights_only=False, map_location=device)
-        system.load_state_dict(state)
-        wall_before = float(state.get("wall_s", 0.0))
-    else:
-        frame0 = dataset[0]
-        _maybe_fail("mapper", fail_at, 0)
-        _record(system, frame0, system.mapper.step(system.to_device(frame0), initial_pose(frame0)))
-    version, upto = 0, system.frames_done - 1
-
-    def publish(**extra) -> None:
-        snap = {"version": version, "upto": upto, "nmap": _clone(system.nmap.state_dict())}
-        link.maps.put({**snap, **extra})
-
-    last = system._last.cpu()
-    publish(start=system.frames_done, last=last, prev=_clone(system._prev))
-    with link.progress.get_lock():
-        link.progress[0], link.progress[1] = upto, version
-    while not link.stop.is_set():
-        if link.leaving():
-            raise _Leave
-        try:
-            msg = link.track.get(timeout=_POLL_S)
-        except queue.Empty:
-            continue
-        if msg is None:
-            break
-        i = msg["index"]
-        if i != system.frames_done:
-            raise RuntimeError(f"mapper expected frame {system.frames_done}, the tracker sent {i}")
-        _maybe_fail("mapper", fail_at, i)
-        frame = dataset[i]
-        c2w = torch.as_tensor(msg["c2w"], device=device)
-        system.tracking_ms.extend(msg["iter_ms"])
-        mapped = system.frames_done % cfg.mapping.every == 0
-        if mapped:
-            c2w = system.mapper.step(system.to_device(frame), c2w)
-        _record(system, frame, c2w)
-        upto = i
-        if mapped:
-            version += 1
-            publish()  # before the progress, so the version the tracker waits for is on its way
-        with link.progress.get_lock():
-            link.progress[0], link.progress[1] = upto, version
-        hmv = system.nmap.hmv
-        info = {"index": i, "mapped": mapped, "sparse": hmv.num_sparse, "dense": hmv.num_dense}
-        link.events.put(("mapped", {**info, "keyframes": len(system.mapper.keyframes)}))
-    link.maps.cancel_join_thread()  # snapshots nobody will read must not hold the exit
-    buf = io.BytesIO()
-    torch.save(system.state_dict(), buf)
-    link.events.put(("result", {"state": buf.getvalue(), "wall_before": wall_before}))
 
 
 # -- parent --------------------------------------------------------------------------------------
@@ -310,16 +108,19 @@ def _sigint_sets(event):
         signal.signal(signal.SIGINT, old)
 
 
-def _start_ignoring_sigint(procs) -> None:
-    """Start the children with SIGINT ignored: the disposition survives exec and Python keeps it."""
+def _start_ignoring_sigint(procs: dict) -> None:
+    """Start the children with SIGINT ignored: the disposition survives exec and Python keeps it
+    (a handler would not: exec resets it). The parent ignores SIGINT only while each start call
+    runs (milliseconds); a Ctrl-C in that window is lost, the next one is not."""
     main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-    try:
-        for p in procs:
+    for p in procs.values():
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
             p.start()
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, old)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
+    log.info("started %s", ", ".join(f"the {name} (pid {p.pid})" for name, p in procs.items()))
 
 
 def _exit_status(code: int) -> str:
@@ -334,7 +135,7 @@ def _exit_status(code: int) -> str:
 class _Supervisor:
     """Relays the children's events and watches their exit codes until the mapper's state arrives."""
 
-    def __init__(self, procs: dict, link: _Link, total: int, initial: int, name: str) -> None:
+    def __init__(self, procs: dict, link: Link, total: int, initial: int, name: str) -> None:
         self.procs = procs
         self.link = link
         self.tracked: list[dict] = []
@@ -359,7 +160,7 @@ class _Supervisor:
                 what = "exited without handing over its state" if exited[1] == 0 else "died"
                 self._fail(exited[0], f"{what} ({_exit_status(exited[1])}), no traceback")
             try:
-                event = self.link.events.get(timeout=_POLL_S)
+                event = self.link.events.get(timeout=POLL_S)
             except queue.Empty:
                 continue
             if event[0] == "result":
@@ -367,18 +168,29 @@ class _Supervisor:
             self._handle(event)
 
     def _exited(self, now: float) -> tuple[str, int, float] | None:
-        """A child that ended abnormally; its traceback (or the result) may still be in the pipe."""
+        """A child that ended abnormally, and until when to wait for what it may have sent: exit
+        code 1 follows a traceback already in the pipe, 0 the mapper's state; others send nothing."""
         for name, p in self.procs.items():
             code = p.exitcode
             if code is None or (code == 0 and name == "tracker"):
                 continue
-            return name, code, now + _GRACE_S
+            return name, code, now + (_GRACE_S if code in (0, 1) else 0.0)
         return None
 
     def _handle(self, event: tuple) -> None:
         kind = event[0]
         if kind == "error":
-            self._fail(event[1], event[2])
+            who, detail = event[1], event[2]
+            for name, p in self.procs.items():
+                # A child killed outright breaks the other's transfers: blame the dead one.
+                if name != who and p.exitcode not in (None, 0, 1):
+                    last = detail.rstrip().splitlines()[-1]
+                    self._fail(
+                        name,
+                        f"died ({_exit_status(p.exitcode)}), no traceback\n"
+                        f"(then the {who} failed too: {last})",
+                    )
+            self._fail(who, detail)
         elif kind == "tracked":
             info = event[1]
             self.tracked.append(info)
@@ -412,9 +224,10 @@ class _Supervisor:
 
 
 def _join(procs: dict) -> None:
-    for p in procs.values():
+    started = [p for p in procs.values() if p.pid is not None]
+    for p in started:
         p.join(timeout=_GRACE_S)
-    for p in procs.values():
+    for p in started:
         if p.is_alive():
             p.terminate()
             p.join(timeout=_GRACE_S)
@@ -432,6 +245,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     from neuv_slam.slam.pipeline import CHECKPOINT, Interrupted, write_run_outputs
 
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     checkpoint = str(out_dir / CHECKPOINT) if resume else None
     initial = 0
     if resume:
@@ -439,7 +253,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
             raise ConfigError(f"--resume {out_dir}: no {CHECKPOINT} there to continue from")
         initial = int(torch.load(checkpoint, weights_only=False, map_location="cpu")["frames_done"])
     ctx = mp.get_context("spawn")
-    link = _Link(
+    link = Link(
         events=ctx.Queue(),
         track=ctx.Queue(),
         maps=ctx.Queue(),
@@ -453,13 +267,13 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     tracker_threads, mapper_threads = split_threads(torch.get_num_threads())
     procs = {
         "tracker": ctx.Process(
-            target=_child,
-            args=("tracker", _track, tracker_threads, link, cfg, tracker_dev),
+            target=child_main,
+            args=("tracker", track_loop, tracker_threads, link, cfg, tracker_dev),
             name="neuv_slam-tracker",
         ),
         "mapper": ctx.Process(
-            target=_child,
-            args=("mapper", _map, mapper_threads, link, cfg, mapper_dev, checkpoint),
+            target=child_main,
+            args=("mapper", map_loop, mapper_threads, link, cfg, mapper_dev, checkpoint),
             name="neuv_slam-mapper",
         ),
     }
@@ -475,16 +289,14 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     sup = _Supervisor(procs, link, len(dataset), initial, cfg.name)
     try:
         with _sigint_sets(link.stop):
-            _start_ignoring_sigint(procs.values())
+            _start_ignoring_sigint(procs)
             result = sup.wait_result()
     except BaseException:
         link.abort.set()
         raise
     finally:
         sup.close()
-        log.info("DEBUG joining")
         _join(procs)
-        log.info("DEBUG joined %s", [p.exitcode for p in procs.values()])
     wall_s = result["wall_before"] + time.perf_counter() - t0
     state = torch.load(io.BytesIO(result["state"]), weights_only=False, map_location=mapper_dev)
     system = SlamSystem(cfg, mapper_dev)

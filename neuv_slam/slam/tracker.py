@@ -57,7 +57,7 @@ class Tracker:
         for p in nmap.field.parameters():
             p.requires_grad_(False)
         try:
-            for it in range(1, cfg.iters + 1):  # noqa: B007 (read after the loop)
+            for it in range(1, cfg.iters + 1):
                 t0 = time.perf_counter()
                 # Exponential decay to lr_final x lr: Adam's steps are ~lr in size whatever the
                 # gradient, so a constant rate leaves the pose jittering at that scale.

@@ -1,0 +1,239 @@
+"""The tracker and mapper processes of the two-process mode (design: neuv_slam/slam/multiprocess.py).
+
+`child_main(role, body, threads, link, ...)` is each process's entry point; `track_loop` and
+`map_loop` are their bodies. Everything they exchange travels through a `Link`.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import queue
+import signal
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from neuv_slam.config import Config
+from neuv_slam.datasets import make_dataset
+from neuv_slam.slam.system import SlamSystem, initial_pose
+from neuv_slam.slam.tracker import predict_pose
+
+__all__ = ["FAIL_ENV", "FAIL_KIND_ENV", "POLL_S", "Link", "child_main", "map_loop", "track_loop"]
+
+FAIL_ENV = {"mapper": "NEUV_SLAM_FAIL_MAPPER_AT", "tracker": "NEUV_SLAM_FAIL_TRACKER_AT"}
+FAIL_KIND_ENV = "NEUV_SLAM_FAIL_KIND"
+POLL_S = 0.05  # every wait is a poll of this period that also checks stop / abort / parent
+_MAX_TB = 20000  # characters of a traceback sent to the parent (a pipe holds 64 KiB)
+
+
+@dataclass
+class Link:
+    """What the children share with the parent and with each other."""
+
+    events: Any  # child -> parent: ("tracked" | "mapped" | "result" | "error", ...)
+    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms"}, then None
+    maps: Any  # mapper -> tracker: map snapshots {"version", "upto", "nmap", ...}
+    progress: Any  # mp.Array("q", 2): (last frame the mapper finished, map version after it)
+    stop: Any  # Ctrl-C: finish the current frame, hand over the state
+    abort: Any  # the other process failed: leave now
+    parent_pid: int
+
+    def leaving(self) -> bool:
+        return self.abort.is_set() or os.getppid() != self.parent_pid
+
+
+class _Leave(Exception):
+    """Raised inside a child to leave quietly (abort, or the parent is gone)."""
+
+
+def _fail_at(role: str) -> int | None:
+    text = os.environ.get(FAIL_ENV[role])
+    if text is None:
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{FAIL_ENV[role]}={text!r}: expected a frame index") from None
+
+
+def _maybe_fail(role: str, fail_at: int | None, index: int) -> None:
+    if fail_at != index:
+        return
+    when = f"{time.time():.3f}"
+    print(f"neuv_slam: injected {role} failure at frame {index}, unix time {when}", file=sys.stderr)
+    if os.environ.get(FAIL_KIND_ENV, "raise") == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    raise RuntimeError(f"{role} failure injected at frame {index} ({FAIL_ENV[role]}) at {when}")
+
+
+def child_main(role: str, body, threads: int, link: Link, *args) -> None:
+    """Process entry point: run `body`, report any exception to the parent, exit accordingly."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(threads)
+    try:
+        body(link, *args)
+    except _Leave:
+        os._exit(0)
+    except BaseException:
+        if link.stop.is_set() and role == "tracker":
+            os._exit(0)  # after Ctrl-C the tracker's work is discarded anyway
+        link.events.put(("error", role, traceback.format_exc()[-_MAX_TB:]))
+        link.events.close()
+        link.events.join_thread()  # the traceback must be in the pipe before the process ends
+        os._exit(1)
+
+
+# -- tracker -------------------------------------------------------------------------------------
+
+
+class _MapView:
+    """The tracker's copy of the map: the newest snapshot received so far."""
+
+    def __init__(self, system: SlamSystem, link: Link) -> None:
+        self.system = system
+        self.link = link
+        self.version = -1
+        self.first: dict | None = None
+
+    def refresh(self, block: bool) -> None:
+        snap = None
+        try:
+            snap = self.link.maps.get(timeout=POLL_S) if block else self.link.maps.get_nowait()
+            while True:
+                snap = self.link.maps.get_nowait()
+        except queue.Empty:
+            pass
+        except (EOFError, OSError) as e:  # shared memory is fetched from its sender on receipt
+            raise RuntimeError("lost a map snapshot in transit: did the mapper exit?") from e
+        if snap is not None and snap["version"] > self.version:
+            self.system.nmap.load_state_dict(snap["nmap"])
+            self.version = snap["version"]
+        if snap is not None and "start" in snap:
+            self.first = snap  # version 0 says where to start
+
+    def wait_for(self, version: int) -> None:
+        while self.version < version:
+            if self.link.leaving() or self.link.stop.is_set():
+                raise _Leave
+            self.refresh(block=True)
+
+
+def track_loop(link: Link, cfg: Config, device: str) -> None:
+    """The tracker: wait for map version 0 (it says where to start), then track each frame against
+    the newest map received, holding back while the mapper is more than `slam.max_lag` behind."""
+    dataset = make_dataset(cfg.data)
+    system = SlamSystem(cfg, device)
+    fail_at = _fail_at("tracker")
+    view = _MapView(system, link)
+    view.wait_for(0)
+    start, last, prev = view.first["start"], view.first["last"], view.first["prev"]
+    last = last.to(device)
+    prev = None if prev is None else prev.to(device)
+    for i in range(start, len(dataset)):
+        if link.stop.is_set():
+            break
+        view.refresh(block=False)
+        while True:  # the sync policy
+            with link.progress.get_lock():
+                upto, version = int(link.progress[0]), int(link.progress[1])
+            if i - upto <= cfg.slam.max_lag:
+                break
+            if link.leaving() or link.stop.is_set():
+                raise _Leave
+            view.refresh(block=True)
+        view.wait_for(version)
+        _maybe_fail("tracker", fail_at, i)
+        res = system.tracker.track(
+            system.nmap, system.to_device(dataset[i]), predict_pose(last, prev, cfg.tracking.motion)
+        )
+        prev, last = last, res.c2w
+        link.track.put({"index": i, "c2w": res.c2w.cpu().numpy(), "iter_ms": res.iter_ms})
+        hmv = system.nmap.hmv
+        info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
+        link.events.put(("tracked", info))
+    link.track.put(None)
+    link.track.close()
+    link.track.join_thread()  # the mapper must get every pose and the end marker
+
+
+# -- mapper --------------------------------------------------------------------------------------
+
+
+def _clone(x):
+    if isinstance(x, torch.Tensor):
+        return x.detach().clone()
+    if isinstance(x, dict):
+        return {k: _clone(v) for k, v in x.items()}
+    return x
+
+
+def _record(system: SlamSystem, frame, c2w: torch.Tensor) -> None:
+    """The bookkeeping of SlamSystem.process after a frame, so checkpoints resume in either mode."""
+    system._prev, system._last = system._last, c2w.detach()
+    system.traj.append(frame, c2w, frame.c2w_gt)
+    system.frames_done += 1
+
+
+def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> None:
+    """The mapper: bootstrap on frame 0 (or load `checkpoint`), publish version 0, then integrate and
+    map each tracked pose, publishing a snapshot per mapping step; finally hand over the state."""
+    dataset = make_dataset(cfg.data)
+    system = SlamSystem(cfg, device)
+    fail_at = _fail_at("mapper")
+    wall_before = 0.0
+    if checkpoint:
+        state = torch.load(checkpoint, weights_only=False, map_location=device)
+        system.load_state_dict(state)
+        wall_before = float(state.get("wall_s", 0.0))
+    else:
+        frame0 = dataset[0]
+        _maybe_fail("mapper", fail_at, 0)
+        _record(system, frame0, system.mapper.step(system.to_device(frame0), initial_pose(frame0)))
+    version, upto = 0, system.frames_done - 1
+
+    def publish(**extra) -> None:
+        snap = {"version": version, "upto": upto, "nmap": _clone(system.nmap.state_dict())}
+        link.maps.put({**snap, **extra})
+
+    last = system._last.cpu()
+    publish(start=system.frames_done, last=last, prev=_clone(system._prev))
+    with link.progress.get_lock():
+        link.progress[0], link.progress[1] = upto, version
+    while not link.stop.is_set():
+        if link.leaving():
+            raise _Leave
+        try:
+            msg = link.track.get(timeout=POLL_S)
+        except queue.Empty:
+            continue
+        if msg is None:
+            break
+        i = msg["index"]
+        if i != system.frames_done:
+            raise RuntimeError(f"mapper expected frame {system.frames_done}, the tracker sent {i}")
+        _maybe_fail("mapper", fail_at, i)
+        frame = dataset[i]
+        c2w = torch.as_tensor(msg["c2w"], device=device)
+        system.tracking_ms.extend(msg["iter_ms"])
+        mapped = system.frames_done % cfg.mapping.every == 0
+        if mapped:
+            c2w = system.mapper.step(system.to_device(frame), c2w)
+        _record(system, frame, c2w)
+        upto = i
+        if mapped:
+            version += 1
+            publish()  # before the progress, so the version the tracker waits for is on its way
+        with link.progress.get_lock():
+            link.progress[0], link.progress[1] = upto, version
+        hmv = system.nmap.hmv
+        info = {"index": i, "mapped": mapped, "sparse": hmv.num_sparse, "dense": hmv.num_dense}
+        link.events.put(("mapped", {**info, "keyframes": len(system.mapper.keyframes)}))
+    link.maps.cancel_join_thread()  # snapshots nobody will read must not hold the exit
+    buf = io.BytesIO()
+    torch.save(system.state_dict(), buf)
+    link.events.put(("result", {"state": buf.getvalue(), "wall_before": wall_before}))

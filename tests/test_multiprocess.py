@@ -1,0 +1,150 @@
+"""The two-process mode (issue 4): accuracy against sequential, failures, Ctrl-C, sync policy, growth.
+
+Failures are injected through environment variables (neuv_slam/slam/multiprocess.py, FAIL_ENV):
+the failing child prints the unix time of its failure, so "exits within seconds" is measured from
+the failure itself rather than from process start-up.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+
+import pytest
+import slam_fixtures as sf
+
+from neuv_slam.datasets import make_dataset
+from neuv_slam.slam.multiprocess import FAIL_ENV, FAIL_KIND_ENV, ProcessFailed, split_threads
+from neuv_slam.slam.pipeline import is_complete, run_slam
+
+FAILURE_TO_EXIT_S = 5.0
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return sf.scene_cache(tmp_path_factory)
+
+
+def _failure_time(stderr: str) -> float:
+    match = re.search(r"injected \w+ failure at frame \d+, unix time ([\d.]+)", stderr)
+    assert match, stderr
+    return float(match.group(1))
+
+
+def test_split_threads():
+    assert split_threads(1) == (1, 1)
+    assert split_threads(2) == (1, 1)
+    assert split_threads(7) == (3, 4)
+    assert split_threads(16) == (8, 8)
+
+
+def test_finishes_with_ate_within_2x_of_sequential(tmp_path_factory, tmp_path, cache):
+    _, sequential = sf.sequential_run(tmp_path_factory, cache)
+    out = tmp_path / "run"
+    cfg = sf.slam_config(cache, "slam.mode=multiprocess", f"output.dir={out}")
+    metrics = run_slam(cfg, make_dataset(cfg.data), out)
+    assert metrics["complete"] is True and metrics["frames"] == sf.N_FRAMES
+    for name in ("traj_est.tum", "traj_est.txt", "mesh.ply", "checkpoint.pt", "metrics.json"):
+        assert (out / name).is_file(), name
+    assert len(sf.poses(out)) == sf.N_FRAMES
+    mp_ate, seq_ate = metrics["ate"]["rmse_cm"], sequential["ate"]["rmse_cm"]
+    print(f"ATE RMSE multiprocess {mp_ate:.2f} cm, sequential {seq_ate:.2f} cm")
+    assert mp_ate <= 2 * seq_ate
+    lags = metrics["sync"]["lags"]
+    assert len(lags) == sf.N_FRAMES - 1 and 1 <= min(lags) and max(lags) <= cfg.slam.max_lag
+
+
+@pytest.mark.parametrize("role", ["mapper", "tracker"])
+def test_child_exception_exits_nonzero_with_its_error(tmp_path, cache, role):
+    out = tmp_path / "run"
+    args = sf.cli_args(cache, out, "slam.mode=multiprocess")
+    env = sf.cli_env(**{FAIL_ENV[role]: "3"})
+    code, err = sf.run_cli(args, env, tmp_path, timeout=120)
+    exited = time.time()
+    assert code == 1, err
+    assert f"the {role} process failed" in err
+    assert f"RuntimeError: {role} failure injected at frame 3" in err  # the child's traceback
+    assert exited - _failure_time(err) < FAILURE_TO_EXIT_S
+    assert (out / "config.yaml").is_file() and not is_complete(out)
+    sf.assert_gone(sf.child_pids(out / "log.txt"))
+
+
+@pytest.mark.parametrize("role", ["mapper"])
+def test_child_crash_without_traceback(tmp_path, cache, monkeypatch, capfd, role):
+    """A child killed outright (no traceback) is seen through its exit code. The mapper is the
+    harder case: the state never arrives, and the tracker's next transfer from it breaks too."""
+    monkeypatch.setenv(FAIL_ENV[role], "2")
+    monkeypatch.setenv(FAIL_KIND_ENV, "kill")
+    out = tmp_path / "run"
+    out.mkdir()
+    cfg = sf.slam_config(cache, "slam.mode=multiprocess", "data.max_frames=8")
+    with pytest.raises(
+        ProcessFailed, match=f"the {role} process failed:\ndied \\(killed by SIGKILL"
+    ):
+        run_slam(cfg, make_dataset(cfg.data), out)
+    assert time.time() - _failure_time(capfd.readouterr().err) < FAILURE_TO_EXIT_S
+    assert not is_complete(out)
+
+
+def test_ctrl_c_to_the_process_group_then_resume(tmp_path, cache):
+    """A terminal's Ctrl-C reaches the parent and both children while the children are still
+    starting up: they must ignore it from their first instruction, the parent must stop them
+    cleanly and write a checkpoint. `--resume` (still two processes) then completes the run.
+
+    The resumed part also checks the sync policy (a fast tracker is held max_lag frames ahead of a
+    slow mapper) and map growth across processes (a 64-row initial capacity grows many times, and
+    the tracker's copy follows each published version).
+    """
+    out = tmp_path / "run"
+    max_lag, n = 3, 10
+    extra = [
+        "slam.mode=multiprocess",
+        f"slam.max_lag={max_lag}",
+        f"data.max_frames={n}",
+        "tracking.iters=4",
+        "mapping.iters=10",
+        "mapping.first_iters=20",
+        "map.initial_capacity=64",
+        "output.render_frames=0",
+    ]
+    env = sf.cli_env()
+    proc = sf.start_cli(
+        sf.cli_args(cache, out, *extra), env, tmp_path / "first", start_new_session=True
+    )
+    sf.wait_for_log(out / "log.txt", r"started the tracker \(pid \d+\), the mapper", proc, 60)
+    # The children are now importing torch (seconds): a Ctrl-C that killed them would show.
+    os.killpg(proc.pid, signal.SIGINT)
+    code, err = sf.finish(proc, tmp_path / "first", timeout=90)
+    assert code == 130, err
+    assert "KeyboardInterrupt" not in err and "process failed" not in err, err
+    sf.assert_gone(sf.child_pids(out / "log.txt"))
+    done = sf.final_state(out)["frames_done"]
+    assert 1 <= done < n
+    assert not is_complete(out)
+
+    code, err = sf.run_cli(["--resume", str(out)], env, tmp_path / "resume", timeout=180)
+    assert code == 0, err
+    assert is_complete(out) and len(sf.poses(out)) == n
+    sync = json.loads((out / "metrics.json").read_text())["sync"]
+    assert sync["frames"] == list(range(done, n))
+    lags, versions, vertices = sync["lags"], sync["map_versions"], sync["map_vertices"]
+    print(f"resumed at frame {done}; lags {lags}; map versions {versions}")
+    assert all(1 <= lag <= max_lag for lag in lags)
+    assert max_lag in lags  # the tracker is faster, so it does run ahead, up to the bound
+    assert versions == sorted(versions) and versions[-1] > versions[0]
+    assert vertices == sorted(vertices) and vertices[-1] > vertices[0] > 64
+
+
+def test_children_leave_when_the_parent_dies(tmp_path, cache):
+    """SIGKILL gives the parent no chance to stop its children: they must notice and leave."""
+    out = tmp_path / "run"
+    args = sf.cli_args(cache, out, "slam.mode=multiprocess")
+    proc = sf.start_cli(args, sf.cli_env(), tmp_path)
+    sf.wait_for_log(out / "log.txt", r" frame 2: \d+ sparse", proc, timeout=90)
+    proc.kill()
+    proc.wait(timeout=10)
+    sf.assert_gone(sf.child_pids(out / "log.txt"), timeout=10)

@@ -1,0 +1,83 @@
+"""Sequential SLAM on 30 low-resolution frames of the synthetic scene (issue 4).
+
+ATE RMSE under 2 cm; a second run with the same seed gives the same trajectory and map bit for bit;
+a run stopped by SIGINT leaves a checkpoint and outputs, and `--resume` from it ends in exactly the
+state of the uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+
+import numpy as np
+import pytest
+import slam_fixtures as sf
+import torch
+
+from neuv_slam.eval.trajectory import read_tum
+from neuv_slam.slam.pipeline import is_complete
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return sf.scene_cache(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, cache):
+    return sf.sequential_run(tmp_path_factory, cache)
+
+
+def _assert_same_end_state(run_dir, ref_dir) -> None:
+    """Same poses, keyframes and map, bit for bit."""
+    a, b = sf.final_state(run_dir), sf.final_state(ref_dir)
+    assert a["frames_done"] == b["frames_done"] == sf.N_FRAMES
+    np.testing.assert_array_equal(np.stack(a["traj"]["c2w"]), np.stack(b["traj"]["c2w"]))
+    assert [k["index"] for k in a["mapper"]["keyframes"]] == [
+        k["index"] for k in b["mapper"]["keyframes"]
+    ]
+    for part in ("hmv", "field"):
+        for key, value in b["nmap"][part].items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(a["nmap"][part][key], value), (part, key)
+
+
+@pytest.mark.slow
+def test_sequential_ate_under_2cm(reference):
+    _, metrics = reference
+    assert metrics["complete"] is True and metrics["frames"] == sf.N_FRAMES
+    print(f"sequential ATE RMSE {metrics['ate']['rmse_cm']:.2f} cm")
+    assert metrics["ate"]["rmse_cm"] < 2.0
+
+
+@pytest.mark.slow
+def test_same_seed_gives_identical_run(tmp_path_factory, cache, reference):
+    """The CLI run (same config and seed, one thread) repeats the in-process run exactly."""
+    run_dir = sf.cli_run(tmp_path_factory, cache)
+    _assert_same_end_state(run_dir, reference[0])
+
+
+@pytest.mark.slow
+def test_sigint_leaves_checkpoint_and_resume_completes_identically(tmp_path, cache, reference):
+    out = tmp_path / "run"
+    env = sf.cli_env()
+    proc = sf.start_cli(sf.cli_args(cache, out), env, tmp_path / "first")
+    sf.wait_for_log(out / "log.txt", r"^.* frame 8: ", proc, timeout=120)
+    proc.send_signal(signal.SIGINT)
+    code, err = sf.finish(proc, tmp_path / "first", timeout=60)
+    assert code == 130, err
+    assert "interrupted: stopped after" in err and "Traceback" not in err
+    metrics = json.loads((out / "metrics.json").read_text())
+    done = sf.final_state(out)["frames_done"]
+    assert 9 <= done < sf.N_FRAMES, "the run went on long after SIGINT"
+    assert metrics["complete"] is False and metrics["frames"] == done and not is_complete(out)
+    stamps, _ = read_tum(out / "traj_est.tum")
+    assert len(stamps) == done and (out / "mesh.ply").stat().st_size > 0
+
+    code, err = sf.run_cli(["--resume", str(out)], env, tmp_path / "resume", timeout=180)
+    assert code == 0, err
+    assert is_complete(out)
+    stamps, _ = read_tum(out / "traj_est.tum")
+    assert len(stamps) == sf.N_FRAMES
+    _assert_same_end_state(out, reference[0])

@@ -1,0 +1,123 @@
+"""Tracking alone, against a map fitted from GT poses of the synthetic scene (issue 4).
+
+A pose perturbed by 5 cm and 3 degrees must converge to within 5 mm and 0.3 degrees of GT. The map
+is fitted from frames 2 and 4 (three passes of Mapper.step at their GT poses) and frame 3, which
+the map never saw, is tracked. The tracker runs 100 iterations from lr 0.02 (decaying to 0.002):
+a 5 cm / 3 degree start is several frames' worth of motion, and the per-frame defaults (30
+iterations from 0.01) stop at about 1.5 cm from it. Measured: 1.5-2.8 mm and 0.04-0.06 degrees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import slam_fixtures as sf
+import torch
+
+from neuv_slam.datasets import make_dataset
+from neuv_slam.geometry import pose_distance, se3_exp, so3_exp
+from neuv_slam.slam.rays import make_rays, sample_pixels
+from neuv_slam.slam.system import SlamSystem
+from neuv_slam.slam.tracker import Tracker, predict_pose
+
+MAPPED = (2, 4)
+TRACKED = 3
+FIT = ["mapping.rays=1024", "mapping.iters=30", "mapping.first_iters=150"]
+TRACK = ["tracking.rays=1024", "tracking.iters=100", "tracking.lr=0.02"]
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    """(system with the fitted map, FrameData of the tracked frame)."""
+    cfg = sf.slam_config(sf.scene_cache(tmp_path_factory), *FIT, *TRACK)
+    dataset = make_dataset(cfg.data)
+    system = SlamSystem(cfg, "cpu")
+    for _ in range(3):
+        for i in MAPPED:
+            frame = dataset[i]
+            system.mapper.step(system.to_device(frame), torch.as_tensor(frame.c2w_gt).float())
+    return system, system.to_device(dataset[TRACKED])
+
+
+def perturbation(sign: float) -> torch.Tensor:
+    """(4, 4) camera-frame offset: 5 cm along a skew direction, 3 degrees about a skew axis."""
+    t = torch.tensor([1.0, -1.0, 0.5])
+    axis = torch.tensor([1.0, 2.0, -1.0])
+    delta = torch.eye(4)
+    delta[:3, :3] = so3_exp(sign * math.radians(3) * axis / axis.norm())
+    delta[:3, 3] = sign * 0.05 * t / t.norm()
+    return delta
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_perturbed_pose_converges(fitted, sign):
+    system, frame = fitted
+    start = frame.c2w_gt @ perturbation(sign)
+    dt, dr = pose_distance(start.double(), frame.c2w_gt.double())
+    assert abs(float(dt) - 0.05) < 1e-6 and abs(math.degrees(float(dr)) - 3) < 1e-4
+    res = system.tracker.track(system.nmap, frame, start)
+    dt, dr = pose_distance(res.c2w.double(), frame.c2w_gt.double())
+    print(
+        f"tracked from 5 cm / 3 deg: {float(dt) * 1000:.2f} mm, {math.degrees(float(dr)):.3f} deg"
+    )
+    assert float(dt) < 0.005
+    assert math.degrees(float(dr)) < 0.3
+
+
+def _loss_at(system, frame, c2w, u, v) -> float:
+    loss, _, _ = system.nmap.ray_loss(
+        make_rays(frame, u, v, c2w),
+        system.cfg.loss,
+        outlier_factor=system.cfg.tracking.outlier_factor,
+    )
+    return float(loss.detach())
+
+
+def test_result_is_lowest_loss_pose_and_map_stays_frozen(fitted):
+    """The returned loss is the loss of the returned pose on the frame's ray set, it is no worse
+    than the start's, and tracking leaves the map's parameters untouched and trainable."""
+    system, frame = fitted
+    cfg = system.cfg.tracking
+    tracker = Tracker(dataclasses.replace(cfg, iters=8), system.cfg.loss, seed=5)
+    before = {k: v.clone() for k, v in system.nmap.field.state_dict().items()}
+    gen_state = tracker.gen.get_state()
+    start = frame.c2w_gt @ perturbation(1.0)
+    res = tracker.track(system.nmap, frame, start)
+    # The tracker draws its ray set once per frame: replay that draw.
+    gen = torch.Generator()
+    gen.set_state(gen_state)
+    u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, gen)
+    assert _loss_at(system, frame, res.c2w, u, v) == pytest.approx(res.loss, rel=1e-5)
+    assert res.loss < _loss_at(system, frame, start, u, v)
+    assert res.iters == 8 and len(res.iter_ms) == 8
+    for k, v in system.nmap.field.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert all(p.requires_grad for p in system.nmap.field.parameters())
+
+
+def test_early_stop(fitted):
+    system, frame = fitted
+    cfg = system.cfg.tracking
+    tracker = Tracker(dataclasses.replace(cfg, early_stop=1.0), system.cfg.loss, seed=0)
+    res = tracker.track(system.nmap, frame, frame.c2w_gt)
+    assert res.iters == 1
+
+
+def test_pose_off_the_map_raises_naming_the_frame(fitted):
+    system, frame = fitted
+    far = se3_exp(torch.tensor([100.0, 0, 0, 0, 0, 0])) @ frame.c2w_gt
+    with pytest.raises(RuntimeError, match=f"frame {frame.index}: no ray hits the map"):
+        system.tracker.track(system.nmap, frame, far)
+
+
+def test_predict_pose():
+    a = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.05, 0.02, -0.1], dtype=torch.float64))
+    step = se3_exp(torch.tensor([0.02, 0.01, 0.0, 0.0, 0.03, 0.01], dtype=torch.float64))
+    b = step @ a  # one world-frame step from a
+    assert torch.equal(predict_pose(b, a, "zero"), b)
+    assert torch.equal(predict_pose(b, None, "constant_velocity"), b)
+    expected = step @ step @ a  # the same step again
+    assert torch.allclose(predict_pose(b, a, "constant_velocity"), expected, atol=1e-12)
