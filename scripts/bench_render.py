@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ import torch
 
 from neuv_slam.datasets.synthetic import make_scene, synthetic_intrinsics
 from neuv_slam.datasets.synthetic_scene import render_view
+from neuv_slam.eval.timing import cpu_model
 from neuv_slam.field.vdf import VoxelField, sdf_from_depth
 from neuv_slam.geometry import backproject_depth, pixel_rays, transform_points
 from neuv_slam.map import HashMV, edge_mask
@@ -35,16 +35,6 @@ from neuv_slam.render import LossWeights, field_at_samples, render_rays, sample_
 TILE_SPACING = 1000.0  # metres between copies: a multiple of every voxel edge, far beyond any ray
 TRUNCATION = 0.05
 FAR_MARGIN = 0.1  # metres beyond the observed depth, as tracking and mapping sample
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def scene_frames(indices: list[int], width: int, height: int):

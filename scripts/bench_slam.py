@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 from pathlib import Path
 
@@ -20,17 +19,8 @@ import torch
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
+from neuv_slam.eval.timing import cpu_model
 from neuv_slam.slam.pipeline import run_slam
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main() -> None:

@@ -7,16 +7,26 @@ queued inside it, no synchronisation per iteration; results are resolved when re
 
 from __future__ import annotations
 
+import platform
 import resource
 import statistics
 import sys
 import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 
-__all__ = ["StageTimer", "Timer", "module_mb", "peak_memory_mb", "peak_rss_mb", "throughput"]
+__all__ = [
+    "StageTimer",
+    "Timer",
+    "cpu_model",
+    "module_mb",
+    "peak_memory_mb",
+    "peak_rss_mb",
+    "throughput",
+]
 
 _MIB = float(2**20)
 
@@ -163,3 +173,14 @@ def module_mb(obj: torch.nn.Module | torch.Tensor | Iterable | dict) -> float:
 
     visit(obj)
     return sum(seen.values()) / _MIB
+
+
+def cpu_model() -> str:
+    """The CPU's model name (for benchmark records), from /proc/cpuinfo where there is one."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
