@@ -53,6 +53,13 @@ class RawImages(NamedTuple):
     rgb_path: str
     depth_path: str
 
+    @classmethod
+    def read(cls, rgb_path: str | Path, depth_path: str | Path, depth_scale: float) -> RawImages:
+        """Read an RGB image and a 16-bit depth image (raw units per metre: depth_scale)."""
+        return cls(
+            read_rgb(rgb_path), read_depth(depth_path, depth_scale), str(rgb_path), str(depth_path)
+        )
+
 
 def read_rgb(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB image; DatasetError naming the file if it is missing or unreadable."""

@@ -23,9 +23,7 @@ from neuv_slam.datasets.base import (
     DatasetError,
     RawImages,
     RGBDDataset,
-    read_depth,
     read_pose_lines,
-    read_rgb,
 )
 from neuv_slam.datasets.frame import Intrinsics
 
@@ -122,12 +120,7 @@ class FolderDataset(RGBDDataset):
 
     def _read_images(self, raw_i: int) -> RawImages:
         rgb_path, depth_path = self._rgb[raw_i], self._depth[raw_i]
-        return RawImages(
-            read_rgb(rgb_path),
-            read_depth(depth_path, self.depth_scale),
-            str(rgb_path),
-            str(depth_path),
-        )
+        return RawImages.read(rgb_path, depth_path, self.depth_scale)
 
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
         return None if self._poses is None else self._poses[raw_i]

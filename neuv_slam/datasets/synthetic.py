@@ -36,9 +36,7 @@ from neuv_slam.datasets.base import (
     DatasetError,
     RawImages,
     RGBDDataset,
-    read_depth,
     read_pose_lines,
-    read_rgb,
 )
 from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.datasets.synthetic_scene import (
@@ -412,12 +410,7 @@ class SyntheticDataset(RGBDDataset):
     def _read_images(self, raw_i: int) -> RawImages:
         rgb_path = self.root / "rgb" / f"{raw_i:06d}.png"
         depth_path = self.root / "depth" / f"{raw_i:06d}.png"
-        return RawImages(
-            read_rgb(rgb_path),
-            read_depth(depth_path, self.depth_scale),
-            str(rgb_path),
-            str(depth_path),
-        )
+        return RawImages.read(rgb_path, depth_path, self.depth_scale)
 
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
         return self._poses[raw_i]

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from neuv_slam.datasets import register_dataset
-from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset, read_depth, read_rgb
+from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset
 from neuv_slam.datasets.frame import Intrinsics
 
 __all__ = ["FREIBURG_CAMERAS", "TUMDataset", "associate", "read_tum_list", "read_tum_trajectory"]
@@ -167,12 +167,7 @@ class TUMDataset(RGBDDataset):
 
     def _read_images(self, raw_i: int) -> RawImages:
         rgb_path, depth_path = self._rgb[raw_i], self._depth[raw_i]
-        return RawImages(
-            read_rgb(rgb_path),
-            read_depth(depth_path, self.depth_scale),
-            str(rgb_path),
-            str(depth_path),
-        )
+        return RawImages.read(rgb_path, depth_path, self.depth_scale)
 
     @property
     def depth_timestamps(self) -> np.ndarray:
