@@ -47,6 +47,7 @@ tracking:
   iters: 30
   rays: 1024
   lr: 0.01
+  lr_rot: 0.01
   lr_final: 0.1
   border: 20
   motion: zero           # previous pose as initial guess, as in the paper

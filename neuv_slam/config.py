@@ -148,7 +148,8 @@ class LossConfig:
 class TrackingConfig:
     iters: int = 30  # optimisation iterations per frame
     rays: int = 1024  # rays sampled per iteration
-    lr: float = 0.01  # Adam learning rate on the se(3) pose update
+    lr: float = 0.01  # Adam learning rate of the pose's translation update (metres)
+    lr_rot: float = 0.01  # Adam learning rate of the pose's rotation update (radians)
     lr_final: float = 0.1  # the rate decays exponentially to lr x lr_final at the last iteration
     border: int = 20  # pixels ignored at each image border when sampling rays
     motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model

@@ -9,7 +9,7 @@ import torch
 
 from neuv_slam.config import LossConfig, MapConfig, MappingConfig
 from neuv_slam.datasets.frame import Intrinsics
-from neuv_slam.geometry import pixel_rays, se3_exp
+from neuv_slam.geometry import pixel_rays, retract_pose
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
@@ -135,10 +135,10 @@ class Mapper:
         for _ in range(iters):
             t0 = time.perf_counter()
             u, v = sample_pixels(frame.valid, self.cfg.rays - per * len(window), 0, self.gen)
-            batches = [make_rays(frame, u, v, se3_exp(xi_cur) @ c2w)]
+            batches = [make_rays(frame, u, v, retract_pose(c2w, xi_cur))]
             for i in window:
                 kf = self.keyframes[i]
-                pose = se3_exp(xis[i]) @ kf.c2w if (refine and i in xis) else kf.c2w
+                pose = retract_pose(kf.c2w, xis[i]) if (refine and i in xis) else kf.c2w
                 pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(c2w.device)
                 batches.append(kf.rays(pick, pose))
             loss, _, _ = self.nmap.ray_loss(concat_rays(batches), self.loss_cfg, jitter=self.gen)
@@ -154,8 +154,8 @@ class Mapper:
         with torch.no_grad():
             for i, xi in xis.items():
                 if refine:
-                    self.keyframes[i].c2w = se3_exp(xi) @ self.keyframes[i].c2w
-            c2w = se3_exp(xi_cur.detach()) @ c2w
+                    self.keyframes[i].c2w = retract_pose(self.keyframes[i].c2w, xi)
+            c2w = retract_pose(c2w, xi_cur.detach())
         self.frames_since_kf += 1
         if first or self._is_keyframe(coverage):
             self.keyframes.append(self._new_keyframe(frame, c2w))

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import torch
 
 from neuv_slam.config import LossConfig, TrackingConfig
-from neuv_slam.geometry import invert_pose, se3_exp
+from neuv_slam.geometry import invert_pose, retract_pose
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, make_rays, sample_pixels
 
@@ -31,7 +31,7 @@ def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) ->
 
 
 class Tracker:
-    """Adam on a left-multiplied se(3) update of the initial pose, map frozen.
+    """Adam on a camera-frame se(3) update of the initial pose (geometry.retract_pose), map frozen.
 
     The rays are drawn once per frame among valid-depth pixels away from the border; each iteration
     drops the rays whose depth residual exceeds outlier_factor x the median residual (occlusions,
@@ -46,8 +46,13 @@ class Tracker:
     def track(self, nmap: NeuralMap, frame: FrameData, c2w_init: torch.Tensor) -> TrackResult:
         cfg = self.cfg
         c2w0 = c2w_init.detach().to(nmap.device, torch.float32)
-        xi = torch.zeros(6, device=nmap.device, requires_grad=True)
-        opt = torch.optim.Adam([xi], lr=cfg.lr)
+        # Translation (metres) and rotation (radians) get their own rates: Adam's first steps are
+        # ~lr in every coordinate, and a rotation step moves distant points by lr x their depth.
+        rho = torch.zeros(3, device=nmap.device, requires_grad=True)
+        phi = torch.zeros(3, device=nmap.device, requires_grad=True)
+        opt = torch.optim.Adam(
+            [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}]
+        )
         best_loss, best = float("inf"), c2w0.clone()
         iter_ms: list[float] = []
         it = 0
@@ -61,10 +66,11 @@ class Tracker:
                 t0 = time.perf_counter()
                 # Exponential decay to lr_final x lr: Adam's steps are ~lr in size whatever the
                 # gradient, so a constant rate leaves the pose jittering at that scale.
-                opt.param_groups[0]["lr"] = cfg.lr * cfg.lr_final ** (
-                    (it - 1) / max(cfg.iters - 1, 1)
-                )
-                c2w = se3_exp(xi) @ c2w0
+                decay = cfg.lr_final ** ((it - 1) / max(cfg.iters - 1, 1))
+                for group, lr in zip(opt.param_groups, (cfg.lr, cfg.lr_rot), strict=True):
+                    group["lr"] = lr * decay
+                xi = torch.cat([rho, phi])
+                c2w = retract_pose(c2w0, xi)
                 rays = make_rays(frame, u, v, c2w)
                 loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
                 if rr.kept.numel() == 0:
@@ -74,10 +80,9 @@ class Tracker:
                     best_loss, best = value, c2w.detach().clone()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                before = xi.detach().clone()
                 opt.step()
                 iter_ms.append((time.perf_counter() - t0) * 1000)
-                if (xi.detach() - before).abs().max() < cfg.early_stop:
+                if (torch.cat([rho, phi]).detach() - xi.detach()).abs().max() < cfg.early_stop:
                     break
         finally:
             for p in nmap.field.parameters():
