@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from neuv_slam.map import CORNER_OFFSETS, HashMV, edge_mask, frame_points
+from neuv_slam.map.voxel_index import VoxelIndex, decode_owners
 
 V = 0.2
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -349,6 +350,23 @@ def test_growth_across_many_batches_keeps_every_key_and_id():
     stats = m.memory_stats()
     assert stats["sparse_voxels"] == m.num_sparse and stats["dense_voxels"] == m.num_dense
     assert stats["vertices"] == m.num_vertices and stats["index_mb"] > 0
+
+
+def test_voxel_index_numbers_vertices_in_first_occurrence_order_and_decodes_owners():
+    """VoxelIndex, the storage under HashMV, against a dict twin: known coordinates keep their id,
+    new ones are numbered in order of first occurrence, across calls."""
+    index = VoxelIndex(torch.device("cpu"), 1)
+    g = torch.Generator().manual_seed(4)
+    ref: dict[tuple, int] = {}
+    for _ in range(5):
+        coords = torch.randint(-6, 6, (40, 3), generator=g)
+        expect = [ref.setdefault(tuple(c), len(ref)) for c in coords.tolist()]
+        assert index.number_vertices(coords).tolist() == expect
+    assert index.vertex_coords.tolist() == [list(c) for c in ref]
+    codes = torch.tensor([-1, 0, 1, 6, 7, 2**40 + 1])
+    levels, ids = decode_owners(codes)
+    assert levels.tolist() == [-1 if c < 0 else c % 2 for c in codes.tolist()]
+    assert ids.tolist() == [-1 if c < 0 else c // 2 for c in codes.tolist()]
 
 
 def test_to_device_moves_everything():

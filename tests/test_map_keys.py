@@ -136,8 +136,8 @@ def test_pack_or_absent_marks_unpackable_rows():
 
 def test_package_exports_import():
     import neuv_slam.map as pkg
-    from neuv_slam.map import allocation, hashmv, hashtable, keys
+    from neuv_slam.map import allocation, hashmv, hashtable, keys, voxel_index
 
-    for module in (pkg, keys, hashtable, hashmv, allocation):
+    for module in (pkg, keys, hashtable, hashmv, voxel_index, allocation):
         for name in module.__all__:
             assert getattr(module, name) is not None, f"{module.__name__}.{name}"

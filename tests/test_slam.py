@@ -81,3 +81,26 @@ def test_sigint_leaves_checkpoint_and_resume_completes_identically(tmp_path, cac
     stamps, _ = read_tum(out / "traj_est.tum")
     assert len(stamps) == sf.N_FRAMES
     _assert_same_end_state(out, reference[0])
+
+
+def test_record_books_a_frame_as_process_does(cache):
+    """SlamSystem.record, which the two-process mapper calls per frame: the last two poses shift,
+    the trajectory and the frame count grow, and the checkpoint state carries them."""
+    from neuv_slam.datasets import make_dataset
+    from neuv_slam.slam.system import SlamSystem
+
+    cfg = sf.slam_config(cache)
+    ds = make_dataset(cfg.data)
+    system = SlamSystem(cfg, "cpu")
+    assert system.last_pose is None and system.prev_pose is None
+    poses = [torch.eye(4), torch.eye(4) + 0.01]
+    for i, c2w in enumerate(poses):
+        system.record(ds[i], c2w.requires_grad_(True))
+    assert system.frames_done == 2 and system.traj.indices == [0, 1]
+    assert torch.equal(system.last_pose, poses[1]) and not system.last_pose.requires_grad
+    assert torch.equal(system.prev_pose, poses[0])
+    np.testing.assert_array_equal(system.traj.c2w[1], poses[1].detach().double().numpy())
+    np.testing.assert_array_equal(system.traj.gt[0], ds[0].c2w_gt)
+    state = system.state_dict()
+    assert state["last"] is system.last_pose and state["prev"] is system.prev_pose
+    assert state["frames_done"] == 2

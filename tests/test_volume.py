@@ -136,6 +136,33 @@ def test_first_crossing_matches_a_loop():
             assert math.isclose(float(t_cross[r]), float(z), rel_tol=1e-12)
 
 
+@pytest.mark.parametrize("use_delta", [False, True])
+def test_precomputed_crossing_gives_the_identical_render(use_delta):
+    """render_rays(crossing=first_crossing(...)) is bit for bit the render that finds it itself, with
+    raw padding (NaN sdf, huge t) and a ray without a crossing."""
+    sdf, rgb, t, valid, delta = _random_batch(4)
+    delta = delta if use_delta else None
+    sdf[1] = 1.0  # no crossing: every sample is kept
+    sdf[~valid], t[~valid] = float("nan"), 1e9
+    crossing = first_crossing(sdf, t, valid)
+    assert not bool(crossing[1][1]) and bool(crossing[1][0])
+    renders, grads = [], []
+    for given in (None, crossing):
+        x = sdf.clone().requires_grad_(True)
+        out = render_rays(x, rgb, t, valid, 0.05, delta, 0.15, crossing=given)
+        renders.append(out)
+        grads.append(torch.autograd.grad(out.depth.sum() + out.color.sum(), x)[0])
+    for a, b in zip(renders[0], renders[1], strict=True):
+        assert torch.equal(a.detach(), b.detach())
+    assert torch.equal(grads[0], grads[1])
+    # The crossing handed over is the one used: "no crossing anywhere" keeps every sample.
+    none = (torch.zeros_like(crossing[0]), torch.zeros_like(crossing[1]))
+    unbanded = render_rays(sdf, rgb, t, valid, 0.05, delta)
+    told = render_rays(sdf, rgb, t, valid, 0.05, delta, 0.15, crossing=none)
+    assert torch.equal(told.depth, unbanded.depth)
+    assert not torch.equal(told.depth, renders[0].depth.detach())
+
+
 def test_surface_band_renders_the_first_surface():
     # An occluder [1.0, 1.3] in front of a wall at 2.0: the paper's sums see three crossings.
     t = torch.linspace(0.5, 2.3, 181, dtype=F64)[None]
@@ -243,3 +270,14 @@ def test_bad_input_raises():
         render_rays(sdf, rgb, t, valid, 0.05, delta[:, :3])
     with pytest.raises(ValueError, match="bool"):
         render_rays(sdf, rgb, t, valid.float(), 0.05)
+    crossing = first_crossing(sdf, t, valid)
+    with pytest.raises(ValueError, match="crossing is only used with a surface_band"):
+        render_rays(sdf, rgb, t, valid, 0.05, crossing=crossing)
+    with pytest.raises(ValueError, match=r"crossing must be \(t_cross, found\)"):
+        render_rays(sdf, rgb, t, valid, 0.05, surface_band=0.1, crossing=crossing[:1])
+    with pytest.raises(ValueError, match=r"t_cross must be \(6,\) torch.float64"):
+        render_rays(sdf, rgb, t, valid, 0.05, surface_band=0.1, crossing=(t[:, 0:1], crossing[1]))
+    with pytest.raises(ValueError, match=r"found must be \(6,\) bool"):
+        render_rays(
+            sdf, rgb, t, valid, 0.05, surface_band=0.1, crossing=(crossing[0], valid[:, 0].float())
+        )

@@ -2,9 +2,10 @@
 
 Sparse voxels have edge ``voxel_size`` (level 0), dense voxels half that (level 1). Every corner of either level
 lies on the dense lattice, so one vertex table keyed by dense-lattice integer coordinates numbers every corner
-once, shared across neighbouring voxels and across levels. The indices are ``TensorHashTable``s on the map's
-device; the per-voxel and per-vertex arrays grow by capacity doubling and are exposed as views of their used
-part, so ids are stable forever (the map only grows).
+once, shared across neighbouring voxels and across levels. This module holds the allocation rule and the
+checked public API; the tables themselves (hash indices on the map's device, arrays that grow by capacity
+doubling and are exposed as views of their used part, so ids are stable forever) are a ``VoxelIndex``
+(neuv_slam/map/voxel_index.py).
 
 Keys of a point: the dense key is ``floor(p / dense_size)`` and the sparse key is ``dense_key >> 1``
 (= ``floor(dense_key / 2)``, exact for negatives). Deriving the coarse key from the fine one, instead of dividing
@@ -18,11 +19,9 @@ from typing import NamedTuple
 
 import torch
 
-from neuv_slam.map.hashtable import GrowableRows, TensorHashTable
 from neuv_slam.map.keys import (
     CORNER_OFFSETS,
     MAX_ABS_KEY,
-    cell_and_octant,
     out_of_range,
     pack_keys,
     pack_or_absent,
@@ -30,6 +29,7 @@ from neuv_slam.map.keys import (
     point_keys,
     unique_first,
 )
+from neuv_slam.map.voxel_index import VoxelIndex, decode_owners
 
 __all__ = ["AllocResult", "HashMV"]
 
@@ -64,24 +64,11 @@ def _check_int(x: torch.Tensor, name: str, what: str, width: int | None = None) 
         )
 
 
-def _decode(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Owner codes (2 * id + level, -1 = none) -> level (-1, 0, 1) and voxel id (-1 = none)."""
-    # code >> 63 is 0 for codes >= 0 and -1 (all bits) for -1, which the | turns into level -1.
-    return (code & 1) | (code >> 63), code >> 1
-
-
 class HashMV:
     """Two-level voxel map: sparse voxels of edge ``voxel_size`` plus dense voxels of edge ``voxel_size / 2``.
 
     With ``multires=False`` only sparse voxels are ever allocated (the single-resolution ablation).
-
-    Index layout: one hash table maps each occupied sparse *cell* (holding a sparse voxel, dense
-    voxels, or both) to a row with the cell's sparse voxel id and, for each of its 8 octants (the dense
-    cells inside it), the owner code ``2 * id + level`` of the voxel that owns that octant under the
-    ownership rule (-1 = none). The table stores 8 * row, and row 0 is an all -1 sentinel that absent
-    cells read (lookup default 0), so a point query is one hash lookup, an add and one gather; since
-    every point query goes through it, that table runs at load <= 1/4. A second table maps
-    dense-lattice vertex coordinates to vertex ids (used by allocation only).
+    Storage (a ``VoxelIndex``): a point query is one hash lookup, an add and one gather.
     """
 
     def __init__(
@@ -99,71 +86,46 @@ class HashMV:
         self.dense_size = self.voxel_size / 2
         self.multires = bool(multires)
         self.device = torch.device(device)
-        cap = int(initial_capacity)
-        self._cells = TensorHashTable(self.device, 4 * cap, max_load=0.25)
-        self._verts = TensorHashTable(self.device, 4 * cap)
-        self._cell_sparse = GrowableRows(1, self.device, cap)
-        self._owner = GrowableRows(8, self.device, cap)
-        self._cell_sparse.resize(1)  # row 0: the all -1 sentinel (new rows start as -1)
-        self._owner.resize(1)
-        # Row i holds sparse voxel i's and dense voxel i's entries side by side, so that one gather at
-        # row 2 * id + level (of the (-1, width) view) serves a mixed batch of both levels.
-        self._pair_keys = GrowableRows(6, self.device, cap)
-        self._pair_vertices = GrowableRows(16, self.device, cap)
-        self._n = [0, 0]  # sparse, dense voxel counts
-        self._vertex_coords = GrowableRows(3, self.device, 2 * cap)
+        self._index = VoxelIndex(self.device, int(initial_capacity))
         self._corners = CORNER_OFFSETS.to(self.device)
 
     # -- sizes and views (views of the used rows: read, never write) ----------------------------------
     @property
     def num_sparse(self) -> int:
-        return self._n[0]
+        return self._index.count(0)
 
     @property
     def num_dense(self) -> int:
-        return self._n[1]
+        return self._index.count(1)
 
     @property
     def num_vertices(self) -> int:
-        return self._vertex_coords.n
+        return self._index.num_vertices
 
     @property
     def sparse_keys(self) -> torch.Tensor:
         """(Ns, 3) int64 sparse voxel keys; row = sparse voxel id (a strided view)."""
-        return self._pair_keys.data[: self._n[0], :3]
+        return self._index.keys(0)
 
     @property
     def dense_keys(self) -> torch.Tensor:
         """(Nd, 3) int64 dense voxel keys; row = dense voxel id (a strided view)."""
-        return self._pair_keys.data[: self._n[1], 3:]
+        return self._index.keys(1)
 
     @property
     def sparse_vertices(self) -> torch.Tensor:
         """(Ns, 8) int64 vertex ids of each sparse voxel, CORNER_OFFSETS order (a strided view)."""
-        return self._pair_vertices.data[: self._n[0], :8]
+        return self._index.vertices(0)
 
     @property
     def dense_vertices(self) -> torch.Tensor:
         """(Nd, 8) int64 vertex ids of each dense voxel, CORNER_OFFSETS order (a strided view)."""
-        return self._pair_vertices.data[: self._n[1], 8:]
+        return self._index.vertices(1)
 
     @property
     def vertex_coords(self) -> torch.Tensor:
         """(V, 3) int64 dense-lattice coordinates of each vertex (position = coords * dense_size)."""
-        return self._vertex_coords.view()
-
-    def _append_voxels(
-        self, level: int, keys: torch.Tensor, vertices: torch.Tensor
-    ) -> torch.Tensor:
-        """Store new voxels of one level (keys (k, 3), vertex ids (k, 8)); returns their ids (k,)."""
-        n0 = self._n[level]
-        n1 = n0 + keys.shape[0]
-        for pair, rows in ((self._pair_keys, keys), (self._pair_vertices, vertices)):
-            w = rows.shape[1]
-            pair.resize(n1)
-            pair.data[n0:n1, level * w : (level + 1) * w] = rows
-        self._n[level] = n1
-        return torch.arange(n0, n1, device=self.device)
+        return self._index.vertex_coords
 
     # -- keys ------------------------------------------------------------------------------------------
     def _scaled(self, points: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
@@ -192,17 +154,6 @@ class HashMV:
         """
         dense = torch.floor(self._scaled(points, "point_voxel_keys")[0]).to(torch.int64)
         return dense >> 1, dense
-
-    def _owners(self, packed_dense: torch.Tensor) -> torch.Tensor:
-        """Owner code (2 * id + level, -1 = none) of each packed dense cell (N,) int64."""
-        cell, octant = cell_and_octant(packed_dense)
-        return self._owner.data.view(-1).take(self._cells.lookup(cell, default=0) + octant)
-
-    def _sparse_of_cells(self, sparse_cell_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sparse voxel id (N,) of each sparse cell (N, 3) int64 (-1 = none), and whether the cell is
-        occupied at all (N,) bool."""
-        base = self._cells.lookup(pack_or_absent(2 * sparse_cell_keys), default=0)
-        return self._cell_sparse.data.view(-1).take(base >> 3), base > 0
 
     # -- allocation ------------------------------------------------------------------------------------
     def allocate(self, points: torch.Tensor, is_edge: torch.Tensor) -> AllocResult:
@@ -249,7 +200,7 @@ class HashMV:
         first, _ = unique_first(packed)
         cells = dense[order[first]]
         cell_edge = is_edge[order[first]] & self.multires
-        free = self._owners(packed[first]) < 0
+        free = self._index.owners(packed[first]) < 0
         new_dense = cells[cell_edge & free]
         cand = (cells >> 1)[~cell_edge & free]
         new_sparse = cand[unique_first(pack_unchecked(cand))[0]]
@@ -257,53 +208,14 @@ class HashMV:
         corners = torch.cat(
             [new_dense[:, None, :] + self._corners, 2 * new_sparse[:, None, :] + 2 * self._corners]
         ).reshape(-1, 3)
-        packed = pack_unchecked(corners)
-        vid = self._verts.lookup(packed)
-        missing = torch.nonzero(vid < 0).squeeze(1)
-        first_v, inv_v = unique_first(packed[missing])
-        vid[missing] = nv0 + inv_v
-        fresh = missing[first_v]
-        self._verts.insert(
-            packed[fresh], nv0 + torch.arange(fresh.numel(), device=self.device), check=False
-        )
-        self._vertex_coords.append(corners[fresh])
-        vid = vid.reshape(-1, 8)
+        vid = self._index.number_vertices(corners).reshape(-1, 8)
         b = new_dense.shape[0]
-        dense_ids = self._append_voxels(1, new_dense, vid[:b])
-        sparse_ids = self._append_voxels(0, new_sparse, vid[b:])
-        self._index_voxels(new_dense, dense_ids, new_sparse, sparse_ids)
+        dense_ids = self._index.add_voxels(1, new_dense, vid[:b])
+        sparse_ids = self._index.add_voxels(0, new_sparse, vid[b:])
+        self._index.index_voxels(new_dense, dense_ids, new_sparse, sparse_ids)
         return AllocResult(
             sparse_ids, dense_ids, torch.arange(nv0, self.num_vertices, device=self.device)
         )
-
-    def _index_voxels(
-        self,
-        dense_keys: torch.Tensor,
-        dense_ids: torch.Tensor,
-        sparse_keys: torch.Tensor,
-        sparse_ids: torch.Tensor,
-    ) -> None:
-        """Enter new voxels (keys unique per level, not yet indexed) into the cell table and rows."""
-        cell_d, octant = cell_and_octant(pack_unchecked(dense_keys))
-        packed = torch.cat([cell_d, pack_unchecked(2 * sparse_keys)])
-        rows = self._cells.lookup(packed) >> 3  # -1 stays -1
-        missing = torch.nonzero(rows < 0).squeeze(1)
-        first, inv = unique_first(packed[missing])
-        r0, n_new = self._cell_sparse.n, first.numel()
-        rows[missing] = r0 + inv
-        self._cells.insert(
-            packed[missing[first]], 8 * (r0 + torch.arange(n_new, device=self.device)), check=False
-        )
-        self._cell_sparse.resize(r0 + n_new)
-        self._owner.resize(r0 + n_new)
-        b = dense_keys.shape[0]
-        owner = self._owner.data
-        owner[rows[:b], octant] = 2 * dense_ids + 1
-        # A sparse voxel owns the octants of its cell that no dense voxel owns (dense codes are odd).
-        rs = rows[b:]
-        block = owner[rs]
-        owner[rs] = torch.where((block >= 0) & (block & 1 == 1), block, 2 * sparse_ids[:, None])
-        self._cell_sparse.data[rs, 0] = sparse_ids
 
     # -- queries ---------------------------------------------------------------------------------------
     def lookup_voxels(self, level: int, keys: torch.Tensor) -> torch.Tensor:
@@ -315,8 +227,8 @@ class HashMV:
         _check_int(keys, "lookup_voxels", "keys", 3)
         keys = keys.to(self.device)
         if level == 0:
-            return self._sparse_of_cells(keys)[0]
-        lv, vid = _decode(self._owners(pack_or_absent(keys)))
+            return self._index.sparse_of_cells(keys)[0]
+        lv, vid = decode_owners(self._index.owners(pack_or_absent(keys)))
         return torch.where(lv == 1, vid, -1)
 
     def locate(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -327,12 +239,12 @@ class HashMV:
         """
         q, packable = self._scaled(points, "locate")
         dense = torch.floor(q).to(torch.int64)
-        return _decode(self._owners(pack_or_absent(dense, packable)))
+        return decode_owners(self._index.owners(pack_or_absent(dense, packable)))
 
     def coarse_occupied(self, sparse_cell_keys: torch.Tensor) -> torch.Tensor:
         """Whether each sparse cell holds a sparse voxel or any dense voxel: (N, 3) int64 -> (N,) bool."""
         _check_int(sparse_cell_keys, "coarse_occupied", "sparse_cell_keys", 3)
-        return self._sparse_of_cells(sparse_cell_keys.to(self.device))[1]
+        return self._index.sparse_of_cells(sparse_cell_keys.to(self.device))[1]
 
     def _check_voxels(self, level: torch.Tensor, voxel_id: torch.Tensor, name: str) -> None:
         _check_int(level, name, "level")
@@ -355,7 +267,7 @@ class HashMV:
         """Corner vertex ids: level (N,) int64 in {0, 1}, voxel_id (N,) int64 -> (N, 8) int64."""
         level, voxel_id = level.to(self.device), voxel_id.to(self.device)
         self._check_voxels(level, voxel_id, "voxel_vertex_ids")
-        return self._pair_vertices.data.view(-1, 8).index_select(0, 2 * voxel_id + level)
+        return self._index.vertices_at(2 * voxel_id + level)
 
     def local_coords(
         self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
@@ -369,7 +281,7 @@ class HashMV:
         q, _ = self._scaled(points, "local_coords")
         level, voxel_id = level.to(self.device), voxel_id.to(self.device)
         self._check_voxels(level, voxel_id, "local_coords")
-        key = self._pair_keys.data.view(-1, 3).index_select(0, 2 * voxel_id + level)
+        key = self._index.keys_at(2 * voxel_id + level)
         edge = (2 - level).to(q.dtype)[:, None]  # voxel edge in dense-lattice units
         return (q / edge - key.to(q.dtype)).clamp(0.0, 1.0)
 
@@ -430,11 +342,11 @@ class HashMV:
                 raise ValueError(
                     f"HashMV.from_state_dict: '{n}' disagrees with the voxel keys and 'vertex_coords'"
                 )
-        m._verts.insert(pack_keys(t["vertex_coords"]), torch.arange(nv, device=device), check=False)
-        m._vertex_coords.append(t["vertex_coords"])
-        m._append_voxels(0, t["sparse_keys"], t["sparse_vertices"])
-        m._append_voxels(1, t["dense_keys"], t["dense_vertices"])
-        m._index_voxels(
+        index = m._index
+        index.add_vertices(pack_keys(t["vertex_coords"]), t["vertex_coords"])
+        index.add_voxels(0, t["sparse_keys"], t["sparse_vertices"])
+        index.add_voxels(1, t["dense_keys"], t["dense_vertices"])
+        index.index_voxels(
             t["dense_keys"],
             torch.arange(count["dense_keys"], device=device),
             t["sparse_keys"],
@@ -445,29 +357,17 @@ class HashMV:
     def memory_stats(self) -> dict:
         """Voxel counts per level, vertices, occupied sparse cells, and MB held by indices and id arrays
         (allocated capacity). Vertex parameters (SDF, features) live with the field, not here."""
-        rows = (
-            self._cell_sparse,
-            self._owner,
-            self._pair_keys,
-            self._pair_vertices,
-            self._vertex_coords,
-        )
-        nbytes = self._cells.memory_bytes() + self._verts.memory_bytes()
-        nbytes += sum(r.data.numel() * r.data.element_size() for r in rows)
         return {
             "sparse_voxels": self.num_sparse,
             "dense_voxels": self.num_dense,
             "vertices": self.num_vertices,
-            "cells": self._cell_sparse.n - 1,
-            "index_mb": nbytes / 2**20,
+            "cells": self._index.num_cells,
+            "index_mb": self._index.memory_bytes() / 2**20,
         }
 
     def to(self, device: torch.device | str) -> HashMV:
         """Move the map to ``device`` in place; returns self."""
         self.device = torch.device(device)
-        for x in (self._cells, self._verts, self._cell_sparse, self._owner):
-            x.to(self.device)
-        for x in (self._pair_keys, self._pair_vertices, self._vertex_coords):
-            x.to(self.device)
+        self._index.to(self.device)
         self._corners = self._corners.to(self.device)
         return self

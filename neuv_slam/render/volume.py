@@ -22,7 +22,9 @@ sign change; the paper also excludes points between the surface and the camera):
 ``surface_band`` metres along the ray from the first + to - crossing get weight 0; rays without such a crossing
 keep all samples. With ``delta`` the window edges are soft: a sample keeps the fraction of its cell
 ``[t - delta / 2, t + delta / 2]`` inside the window, which removes the up to half-a-step bias that a hard edge
-gives when the weights are nearly flat across the window (oblique rays).
+gives when the weights are nearly flat across the window (oblique rays). A caller that has already found the
+first crossing (``first_crossing``, e.g. to decode colour only inside the band) hands it over as ``crossing``
+instead of having it computed twice.
 """
 
 from __future__ import annotations
@@ -131,10 +133,13 @@ def first_crossing(
 
 
 def _band_coverage(
-    sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor, delta: torch.Tensor | None, band: float
+    t: torch.Tensor,
+    delta: torch.Tensor | None,
+    band: float,
+    t_cross: torch.Tensor,
+    found: torch.Tensor,
 ) -> torch.Tensor:
     """Fraction (R, S) of each sample's cell inside [t_cross - band, t_cross + band]; 1 without a crossing."""
-    t_cross, found = first_crossing(sdf, t, valid)
     lo, hi = (t_cross - band)[:, None], (t_cross + band)[:, None]
     if delta is None:
         inside = ((t >= lo) & (t <= hi)).to(t.dtype)
@@ -158,6 +163,29 @@ def _check(sdf: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, valid: torch.T
         raise ValueError(f"render_rays: valid must be bool, got {valid.dtype}")
 
 
+def _check_crossing(
+    crossing: tuple[torch.Tensor, torch.Tensor], t: torch.Tensor, surface_band: float | None
+) -> None:
+    if surface_band is None:
+        raise ValueError("render_rays: crossing is only used with a surface_band, got None")
+    if len(crossing) != 2:
+        raise ValueError(
+            f"render_rays: crossing must be (t_cross, found), got {len(crossing)} items"
+        )
+    t_cross, found = crossing
+    r = t.shape[0]
+    if t_cross.shape != (r,) or t_cross.dtype != t.dtype:
+        raise ValueError(
+            f"render_rays: crossing t_cross must be ({r},) {t.dtype}, got shape "
+            f"{tuple(t_cross.shape)} dtype {t_cross.dtype}"
+        )
+    if found.shape != (r,) or found.dtype != torch.bool:
+        raise ValueError(
+            f"render_rays: crossing found must be ({r},) bool, got shape {tuple(found.shape)} "
+            f"dtype {found.dtype}"
+        )
+
+
 def render_rays(
     sdf: torch.Tensor,
     rgb: torch.Tensor,
@@ -166,14 +194,17 @@ def render_rays(
     truncation: float,
     delta: torch.Tensor | None = None,
     surface_band: float | None = None,
+    crossing: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> RenderOut:
     """Depth and colour of rays from their samples.
 
     sdf: (R, S) metres; rgb: (R, S, 3) colours in [0, 1]; t: (R, S) metres along the unit ray; valid: (R, S)
     bool (padding False, values there are ignored even if NaN); truncation: st in metres (> 0);
     delta: (R, S) metres of ray per sample (quadrature weights, see the module docstring) or None for the
-    paper's unweighted sums; surface_band: metres along the ray around the first surface (see the module docstring), None = all
-    samples. Returns RenderOut; gradients flow to sdf and rgb (t is a constant of the sampling).
+    paper's unweighted sums; surface_band: metres along the ray around the first surface (see the module
+    docstring), None = all samples; crossing: ``first_crossing(sdf, t, valid)`` of these very inputs,
+    (t_cross (R,) metres, found (R,) bool), when the caller has it (only with a surface_band; None =
+    computed here). Returns RenderOut; gradients flow to sdf and rgb (t is a constant of the sampling).
     """
     _check(sdf, rgb, t, valid)
     if not truncation > 0:
@@ -184,12 +215,15 @@ def render_rays(
         )
     if delta is not None and delta.shape != sdf.shape:
         raise ValueError(f"render_rays: delta must be {tuple(sdf.shape)}, got {tuple(delta.shape)}")
+    if crossing is not None:
+        _check_crossing(crossing, t, surface_band)
     sdf = torch.where(valid, sdf, torch.zeros_like(sdf))
     rgb = torch.where(valid[..., None], rgb, torch.zeros_like(rgb))
     t = torch.where(valid, t, torch.zeros_like(t))
     quad = torch.ones_like(t) if delta is None else torch.where(valid, delta, torch.zeros_like(t))
     if surface_band is not None:
-        quad = quad * _band_coverage(sdf, t, valid, delta, surface_band)
+        t_cross, found = first_crossing(sdf, t, valid) if crossing is None else crossing
+        quad = quad * _band_coverage(t, delta, surface_band, t_cross, found)
     used = valid & (quad > 0)
     log_w = _log_weights(sdf, truncation) + torch.log(
         torch.where(used, quad, torch.ones_like(quad))

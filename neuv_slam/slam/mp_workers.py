@@ -172,13 +172,6 @@ def _clone(x):
     return x
 
 
-def _record(system: SlamSystem, frame, c2w: torch.Tensor) -> None:
-    """The bookkeeping of SlamSystem.process after a frame, so checkpoints resume in either mode."""
-    system._prev, system._last = system._last, c2w.detach()
-    system.traj.append(frame, c2w, frame.c2w_gt)
-    system.frames_done += 1
-
-
 def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> None:
     """The mapper: bootstrap on frame 0 (or load `checkpoint`), publish version 0, then integrate and
     map each tracked pose, publishing a snapshot per mapping step; finally hand over the state."""
@@ -193,15 +186,15 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
     else:
         frame0 = dataset[0]
         _maybe_fail("mapper", fail_at, 0)
-        _record(system, frame0, system.mapper.step(system.to_device(frame0), initial_pose(frame0)))
+        system.record(frame0, system.mapper.step(system.to_device(frame0), initial_pose(frame0)))
     version, upto = 0, system.frames_done - 1
 
     def publish(**extra) -> None:
         snap = {"version": version, "upto": upto, "nmap": _clone(system.nmap.state_dict())}
         link.maps.put({**snap, **extra})
 
-    last = system._last.cpu()
-    publish(start=system.frames_done, last=last, prev=_clone(system._prev))
+    last = system.last_pose.cpu()
+    publish(start=system.frames_done, last=last, prev=_clone(system.prev_pose))
     with link.progress.get_lock():
         link.progress[0], link.progress[1] = upto, version
     while not link.stop.is_set():
@@ -223,7 +216,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         mapped = system.frames_done % cfg.mapping.every == 0
         if mapped:
             c2w = system.mapper.step(system.to_device(frame), c2w)
-        _record(system, frame, c2w)
+        system.record(frame, c2w)
         upto = i
         if mapped:
             version += 1

@@ -166,9 +166,10 @@ class NeuralMap:
         uvw = self.hmv.local_coords(points, level, vid)
         sdf = t.new_zeros(t.shape).index_put((valid,), self.field.query_sdf(ids, uvw))
         band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
-        colour = valid
+        colour, crossing = valid, None
         if band is not None:
-            t_cross, found = first_crossing(sdf, t, valid)
+            crossing = first_crossing(sdf, t, valid)  # render_rays' band needs it too
+            t_cross, found = crossing
             half = 0.5 * samples.delta
             near_band = (t + half >= (t_cross - band)[:, None]) & (
                 t - half <= (t_cross + band)[:, None]
@@ -179,7 +180,9 @@ class NeuralMap:
         rgb_valid[pick] = self.field.query_color(ids[pick], uvw[pick])
         rgb = t.new_zeros(*t.shape, 3).index_put((valid,), rgb_valid)
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
-        out = render_rays(sdf, rgb, t, valid, sharp, delta=samples.delta, surface_band=band)
+        out = render_rays(
+            sdf, rgb, t, valid, sharp, delta=samples.delta, surface_band=band, crossing=crossing
+        )
         return RayRender(out, samples, sdf, kept)
 
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:

@@ -86,10 +86,26 @@ class SlamSystem:
             c2w = res.c2w
         if self.frames_done % self.cfg.mapping.every == 0:
             c2w = self.mapper.step(fd, c2w)
+        self.record(frame, c2w)
+        return c2w
+
+    def record(self, frame: Frame, c2w: torch.Tensor) -> None:
+        """Book a finished frame with its final pose c2w (4, 4): the motion model's last two poses,
+        the trajectory, the frame count. `process` ends with it; the two-process mapper, whose poses
+        come from the tracker process, calls it per frame, so checkpoints resume in either mode."""
         self._prev, self._last = self._last, c2w.detach()
         self.traj.append(frame, c2w, frame.c2w_gt)
         self.frames_done += 1
-        return c2w
+
+    @property
+    def last_pose(self) -> torch.Tensor | None:
+        """c2w (4, 4) of the last recorded frame (None before the first)."""
+        return self._last
+
+    @property
+    def prev_pose(self) -> torch.Tensor | None:
+        """c2w (4, 4) of the frame recorded before it (None before the second)."""
+        return self._prev
 
     def state_dict(self) -> dict:
         return {
