@@ -49,6 +49,7 @@ tracking:
   lr: 0.01
   lr_rot: 0.01
   lr_final: 0.1
+  beta1: 0.5
   border: 20
   motion: zero           # previous pose as initial guess, as in the paper
   outlier_factor: 10.0
@@ -81,3 +82,4 @@ output:
 
 eval:
   render_every: 5
+  same_volume_every: 0     # Table 5: 10 renders each 10th frame after its mapping step (slow on CPU)

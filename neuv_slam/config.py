@@ -151,6 +151,7 @@ class TrackingConfig:
     lr: float = 0.01  # Adam learning rate of the pose's translation update (metres)
     lr_rot: float = 0.01  # Adam learning rate of the pose's rotation update (radians)
     lr_final: float = 0.1  # the rate decays exponentially to lr x lr_final at the last iteration
+    beta1: float = 0.5  # Adam's momentum (0.9 overshoots within 10-30 iterations)
     border: int = 20  # pixels ignored at each image border when sampling rays
     motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model
     outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored
@@ -196,6 +197,10 @@ class EvalConfig:
     gt_mesh: str = ""  # ground-truth mesh for reconstruction metrics ("" = none)
     render_every: int = 5  # rendering metrics on every n-th frame
     convergence_every_s: float = 0.0  # render a fixed view every this many seconds (0 = off)
+    # Same-training-volume rendering (paper Table 5): right after mapping every n-th processed
+    # frame, render it at its pose (0 = off). Off by default: on CPU one 320x240 render takes ~4 s,
+    # which nearly doubles a fast-preset demo run (docs/ablations.md); 10 = the paper's interval.
+    same_volume_every: int = 0
 
 
 @dataclass
@@ -271,8 +276,29 @@ def _validate(cfg: Config) -> None:
             check(value >= 1, f"{section}.{name}", ">= 1", value)
     check(cfg.mapping.iters >= 0, "mapping.iters", ">= 0", cfg.mapping.iters)
     check(cfg.mapping.window >= 0, "mapping.window", ">= 0", cfg.mapping.window)
+    t = cfg.tracking
+    for name in ("lr", "lr_rot"):
+        check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))
+    check(0 < t.lr_final <= 1, "tracking.lr_final", "in (0, 1]", t.lr_final)
+    check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
     check(cfg.slam.max_lag >= 1, "slam.max_lag", ">= 1", cfg.slam.max_lag)
     check(cfg.output.mesh_spacing > 0, "output.mesh_spacing", "> 0 metres", cfg.output.mesh_spacing)
+    # The mesh lattice is the dense one (voxel_size / 2) even with map.multires=false; checked here
+    # so a bad pair fails at start-up, not after the whole run.
+    dense = cfg.map.voxel_size / 2
+    steps = round(dense / cfg.output.mesh_spacing)
+    check(
+        steps >= 1 and abs(steps * cfg.output.mesh_spacing - dense) <= 1e-6 * dense,
+        "output.mesh_spacing",
+        f"a divisor of the dense voxel edge map.voxel_size / 2 = {dense:g} m",
+        cfg.output.mesh_spacing,
+    )
+    check(
+        cfg.eval.same_volume_every >= 0,
+        "eval.same_volume_every",
+        ">= 0 (0 = off)",
+        cfg.eval.same_volume_every,
+    )
     check(cfg.eval.render_every >= 1, "eval.render_every", ">= 1", cfg.eval.render_every)
 
 

@@ -148,15 +148,24 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
-def retract_pose(c2w: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
-    """The pose c2w (4, 4) moved by the camera-frame twist xi (6,): c2w @ exp(xi).
+def retract_pose(c2w: torch.Tensor, xi: torch.Tensor, pivot_depth: float = 0.0) -> torch.Tensor:
+    """The pose c2w (4, 4) moved by the twist xi (6,) in the camera's axes, rotating about the
+    point pivot_depth metres ahead on the optical axis: c2w @ P @ exp(xi) @ P^-1, P = translation
+    (0, 0, pivot_depth). pivot_depth = 0 is the plain camera-frame update c2w @ exp(xi).
 
-    Tracking and pose refinement optimise xi. In the camera frame a rotation turns about the camera
-    centre, so rotation and translation are decoupled; a world-frame update exp(xi) @ c2w turns
-    about the world origin and couples them by the camera's distance from it, which Adam's
-    per-coordinate steps handle badly (TUM fr1_xyz, fast preset: ATE 4.23 -> 3.46 cm).
+    Tracking and pose refinement optimise xi with Adam, whose steps are per coordinate, so the
+    parametrisation decides how well rotation and translation are separated. A rotation about the
+    camera centre sweeps the observed points sideways by angle x depth (a pan looks like a slide);
+    a rotation about a point among them (the frame's median depth) moves them least, which keeps
+    the two parts of xi nearly independent.
     """
-    return c2w @ se3_exp(xi)
+    if pivot_depth == 0.0:
+        return c2w @ se3_exp(xi)
+    shift = torch.eye(4, dtype=c2w.dtype, device=c2w.device)
+    shift[2, 3] = pivot_depth
+    back = torch.eye(4, dtype=c2w.dtype, device=c2w.device)
+    back[2, 3] = -pivot_depth
+    return c2w @ shift @ se3_exp(xi) @ back
 
 
 def se3_log(T: torch.Tensor) -> torch.Tensor:

@@ -15,11 +15,12 @@ REPLICA_MESHES="${REPLICA_MESHES:-$REPLICA_ROOT/cull_replica_mesh}"
 SEEDS="${SEEDS:-0 1 2 3 4}"
 OUTPUT="${OUTPUT:-outputs}"
 status=0
+# eval.same_volume_every=10: the same-training-volume PSNR of the paper's Table 5 (off by default).
 for scene in room0 room1 room2 office0 office1 office2 office3 office4; do
   # shellcheck disable=SC2086  # SEEDS is a list
   python "$here/sweep.py" --configs "$here/../configs/replica/$scene.yaml" --seeds $SEEDS \
     --output "$OUTPUT" --set "data.root=$REPLICA_ROOT/$scene" \
-    --set "eval.gt_mesh=$REPLICA_MESHES/$scene.ply" \
+    --set "eval.gt_mesh=$REPLICA_MESHES/$scene.ply" --set eval.same_volume_every=10 \
     --eval-args "--cull frustum --no-cull-gt" "$@" || status=1
 done
 python "$here/make_tables.py" "$OUTPUT/replica" --out "$OUTPUT/replica/tables" --skip-incomplete \

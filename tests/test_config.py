@@ -177,6 +177,11 @@ def test_wrong_type_from_set_names_override(tmp_path):
         ("device=gpu", "device"),
         ("data.distortion=[0.1]", "data.distortion"),
         ("render.truncation=0", "render.truncation"),
+        ("tracking.lr_rot=0", "tracking.lr_rot"),
+        ("tracking.beta1=1.0", "tracking.beta1"),
+        ("tracking.lr_final=0", "tracking.lr_final"),
+        ("eval.same_volume_every=-1", "eval.same_volume_every"),
+        ("map.voxel_size=0.1", "output.mesh_spacing"),  # 2 cm does not divide the 5 cm lattice
     ],
 )
 def test_value_validation(tmp_path, override, key):

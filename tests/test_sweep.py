@@ -83,12 +83,22 @@ def test_builtin_grids_expand_to_the_papers_ablations(tmp_path):
     resolution = load_grid("resolution")
     assert [(v.name, dict(v.overrides)) for v in resolution.variants] == [
         ("multires", {"map.voxel_size": 0.2, "map.multires": True}),
-        ("single0.1", {"map.voxel_size": 0.1, "map.multires": False}),
+        (
+            "single0.1",
+            {"map.voxel_size": 0.1, "map.multires": False, "output.mesh_spacing": 0.025},
+        ),
         ("single0.2", {"map.voxel_size": 0.2, "map.multires": False}),
     ]
     job = expand_grid(resolution, tmp_path, eval_command=None)[1]
     assert job.out_dir == tmp_path / "replica/room0/single0.1/seed0"
-    assert job.run_argv[-4:] == ("--set", "map.voxel_size=0.1", "--set", "map.multires=false")
+    assert job.run_argv[-6:] == (
+        "--set",
+        "map.voxel_size=0.1",
+        "--set",
+        "map.multires=false",
+        "--set",
+        "output.mesh_spacing=0.025",
+    )
     assert Path(job.run_argv[3]).is_file()  # built-in configs resolve against the repository
 
 

@@ -2,9 +2,10 @@
 
 A pose perturbed by 5 cm and 3 degrees must converge to within 5 mm and 0.3 degrees of GT. The map
 is fitted from frames 2 and 4 (three passes of Mapper.step at their GT poses) and frame 3, which
-the map never saw, is tracked. The tracker runs 100 iterations from lr 0.02 (decaying to 0.002):
-a 5 cm / 3 degree start is several frames' worth of motion, and the per-frame defaults (30
-iterations from 0.01) stop at about 1.5 cm from it. Measured: 1.5-2.8 mm and 0.04-0.06 degrees.
+the map never saw, is tracked. The tracker runs 100 iterations from lr 0.02 for translation and
+rotation (decaying to 0.002): a 5 cm / 3 degree start is several frames' worth of motion, and the
+per-frame defaults (30 iterations from 0.01) stop at about 1.5 cm from it. Measured: 2.2-2.3 mm
+and 0.06-0.09 degrees.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from neuv_slam.slam.tracker import Tracker, predict_pose
 MAPPED = (2, 4)
 TRACKED = 3
 FIT = ["mapping.rays=1024", "mapping.iters=30", "mapping.first_iters=150"]
-TRACK = ["tracking.rays=1024", "tracking.iters=100", "tracking.lr=0.02"]
+TRACK = ["tracking.rays=1024", "tracking.iters=100", "tracking.lr=0.02", "tracking.lr_rot=0.02"]
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +118,23 @@ def test_predict_pose():
     a = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.05, 0.02, -0.1], dtype=torch.float64))
     step = se3_exp(torch.tensor([0.02, 0.01, 0.0, 0.0, 0.03, 0.01], dtype=torch.float64))
     b = step @ a  # one world-frame step from a
-    assert torch.equal(predict_pose(b, a, "zero"), b)
-    assert torch.equal(predict_pose(b, None, "constant_velocity"), b)
-    expected = step @ step @ a  # the same step again
-    assert torch.allclose(predict_pose(b, a, "constant_velocity"), expected, atol=1e-12)
+    assert torch.equal(predict_pose(b, a, "zero"), b[None])
+    assert torch.equal(predict_pose(b, None, "constant_velocity"), b[None])
+    guesses = predict_pose(b, a, "constant_velocity")
+    expected = step @ step @ a  # the same step again, then the last pose as the fallback
+    assert guesses.shape == (2, 4, 4)
+    assert torch.allclose(guesses[0], expected, atol=1e-12)
+    assert torch.equal(guesses[1], b)
+
+
+def test_tracking_starts_from_the_best_candidate(fitted):
+    """With a candidate off the map (a diverged motion prediction) and a good one, tracking gives
+    exactly what tracking from the good one alone gives."""
+    system, frame = fitted
+    cfg = dataclasses.replace(system.cfg.tracking, iters=4)
+    good = frame.c2w_gt @ perturbation(1.0)
+    far = se3_exp(torch.tensor([100.0, 0, 0, 0, 0, 0])) @ frame.c2w_gt
+    alone = Tracker(cfg, system.cfg.loss, seed=3).track(system.nmap, frame, good)
+    for candidates in (torch.stack([far, good]), torch.stack([good, far])):
+        res = Tracker(cfg, system.cfg.loss, seed=3).track(system.nmap, frame, candidates)
+        assert torch.equal(res.c2w, alone.c2w) and res.loss == alone.loss

@@ -81,7 +81,11 @@ BUILTIN_GRIDS: dict[str, dict] = {
         "configs": _REPLICA,
         "variants": [
             {"name": "multires", "set": {"map.voxel_size": 0.2, "map.multires": True}},
-            {"name": "single0.1", "set": {"map.voxel_size": 0.1, "map.multires": False}},
+            {
+                "name": "single0.1",
+                # the mesh lattice (voxel_size / 2 = 5 cm) is not a multiple of the default 2 cm
+                "set": {"map.voxel_size": 0.1, "map.multires": False, "output.mesh_spacing": 0.025},
+            },
             {"name": "single0.2", "set": {"map.voxel_size": 0.2, "map.multires": False}},
         ],
     },

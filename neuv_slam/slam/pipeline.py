@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from neuv_slam.config import Config
 from neuv_slam.datasets.base import RGBDDataset
+from neuv_slam.datasets.frame import Frame
 from neuv_slam.eval.image_metrics import psnr
 from neuv_slam.slam.outputs import (
     memory_metrics,
@@ -131,6 +132,67 @@ class _Convergence:
         return time.perf_counter() - t0
 
 
+class _SameVolume:
+    """Rendering under the same training volume (paper Table 5, "rendering was conducted at every
+    keyframe interval"): right after the mapping step of every `eval.same_volume_every`-th
+    processed frame (positions 0, n, 2n, ...), render that frame at its estimated pose and record
+    its PSNR against the input image. Every method then renders after the same frames of training.
+    """
+
+    def __init__(self, cfg: Config, out_dir: Path, resume: bool) -> None:
+        self.every = cfg.eval.same_volume_every
+        self.mapping_every = cfg.mapping.every
+        self.points: list[dict] = []
+        self.render_s = 0.0
+        if resume:  # the frames rendered before the interruption, saved with its outputs
+            previous = _read_metrics(out_dir).get("same_volume") or {}
+            self.points = list(previous.get("per_frame", []))
+            self.render_s = float(previous.get("render_s", 0.0))
+
+    def maybe_render(self, system: SlamSystem, frame: Frame) -> float:
+        """Render if the frame just processed is due (call after `system.process(frame)`); returns
+        the seconds it took."""
+        position = system.frames_done - 1
+        if self.every == 0 or position % self.every:
+            return 0.0
+        t0 = time.perf_counter()
+        rgb, _ = system.nmap.render_image(torch.as_tensor(system.traj.c2w[-1]), frame.intrinsics)
+        value = float(psnr(rgb.cpu().clamp(0, 1), torch.as_tensor(frame.rgb)))
+        mapped = position % self.mapping_every == 0
+        self.points.append({"frame": frame.index, "psnr": value, "mapped": mapped})
+        dt = time.perf_counter() - t0
+        self.render_s += dt
+        return dt
+
+    def metrics(self) -> dict:
+        values = [p["psnr"] for p in self.points]
+        unmapped = ""
+        if self.every % self.mapping_every:
+            unmapped = (
+                f"; eval.same_volume_every={self.every} is not a multiple of mapping.every="
+                f"{self.mapping_every}, so frames with mapped=false were rendered after tracking only"
+            )
+        return {
+            "psnr": float(np.mean(values)) if values else None,
+            "every": self.every,
+            "per_frame": self.points,
+            "render_s": self.render_s,
+            "protocol": f"during the run, right after the mapping step of every {self.every}-th "
+            "processed frame (positions 0, n, 2n, ...), that frame rendered at full resolution at "
+            "its estimated pose; PSNR of the colour clamped to [0, 1] against the input image, "
+            "all pixels, mean over those frames; render time excluded from the run's wall time"
+            + unmapped,
+        }
+
+
+def _read_metrics(out_dir: Path) -> dict:
+    path = out_dir / "metrics.json"
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
 def write_run_outputs(
     system: SlamSystem,
     dataset: RGBDDataset,
@@ -138,11 +200,14 @@ def write_run_outputs(
     out_dir: Path,
     wall_s: float,
     complete: bool,
+    same_volume: dict | None = None,
 ) -> dict:
     """Everything of the run-folder contract; metrics.json gets "complete": true only when finished.
 
     Reconstruction and full rendering metrics (culling, LPIPS, every k-th frame) are
-    scripts/eval_run.py's job: they need the GT mesh and take minutes.
+    scripts/eval_run.py's job: they need the GT mesh and take minutes. same_volume: the
+    same-training-volume rendering block (sequential mode); the two-process mode does not measure
+    it, which metrics.json then says (psnr null) when `eval.same_volume_every` asks for it.
     """
     write_trajectories(out_dir, system.traj)
     plot_trajectory(out_dir / "plots" / "trajectory.png", system.traj)
@@ -172,6 +237,14 @@ def write_run_outputs(
     ate = trajectory_metrics(system.traj)
     if ate is not None:
         metrics["ate"] = ate
+    if same_volume is not None:
+        metrics["same_volume"] = same_volume
+    elif cfg.eval.same_volume_every > 0:
+        metrics["same_volume"] = {
+            "psnr": None,
+            "protocol": f"not measured: slam.mode={cfg.slam.mode} renders no frames during the "
+            "run (only the sequential mode does)",
+        }
     metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
     metrics["complete"] = complete
     return merge_metrics(out_dir, metrics)
@@ -192,13 +265,16 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
         wall_before = float(state.get("wall_s", 0.0))
     start = system.frames_done
     t0 = time.perf_counter()
-    paused = 0.0  # seconds spent on convergence renders, excluded from the run's time
+    paused = 0.0  # seconds spent on evaluation renders, excluded from the run's time
     convergence = _Convergence(cfg, dataset, out_dir) if cfg.eval.convergence_every_s > 0 else None
+    same_volume = _SameVolume(cfg, out_dir, resume)
     interrupted = False
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
     with _StopFlag() as stop:
         for i in range(start, len(dataset)):
-            system.process(dataset[i])
+            frame = dataset[i]
+            system.process(frame)
+            paused += same_volume.maybe_render(system, frame)
             log.info(
                 "frame %d: %d sparse / %d dense voxels, %d keyframes",
                 i,
@@ -223,7 +299,15 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
     bar.close()
     wall_s = wall_before + time.perf_counter() - t0 - paused
     complete = not interrupted
-    metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete)
+    metrics = write_run_outputs(
+        system,
+        dataset,
+        cfg,
+        out_dir,
+        wall_s,
+        complete,
+        same_volume.metrics() if same_volume.every > 0 else None,
+    )
     if interrupted:
         state = system.state_dict()
         state["wall_s"] = wall_s

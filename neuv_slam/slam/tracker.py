@@ -24,14 +24,19 @@ class TrackResult:
 
 
 def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) -> torch.Tensor:
-    """Initial guess for the next frame from the last one or two poses (4, 4) c2w."""
+    """Initial guesses (K, 4, 4) c2w for the next frame from the last one or two poses (4, 4).
+
+    "zero": the last pose. "constant_velocity": the last motion repeated, then the last pose as a
+    fallback; the tracker starts from whichever fits the frame better, so one bad motion estimate
+    cannot be extrapolated into a divergence.
+    """
     if motion == "constant_velocity" and prev2 is not None:
-        return prev @ invert_pose(prev2) @ prev
-    return prev.clone()
+        return torch.stack([prev @ invert_pose(prev2) @ prev, prev])
+    return prev.clone()[None]
 
 
 class Tracker:
-    """Adam on a camera-frame se(3) update of the initial pose (geometry.retract_pose), map frozen.
+    """Adam on a camera-axes se(3) update of the initial pose (geometry.retract_pose), map frozen.
 
     The rays are drawn once per frame among valid-depth pixels away from the border; each iteration
     drops the rays whose depth residual exceeds outlier_factor x the median residual (occlusions,
@@ -44,16 +49,20 @@ class Tracker:
         self.gen = torch.Generator().manual_seed(seed)
 
     def track(self, nmap: NeuralMap, frame: FrameData, c2w_init: torch.Tensor) -> TrackResult:
+        """c2w_init: (4, 4) initial pose, or (K, 4, 4) candidates (predict_pose): the optimisation
+        starts from the candidate with the lowest loss on the frame's rays."""
         cfg = self.cfg
-        c2w0 = c2w_init.detach().to(nmap.device, torch.float32)
+        inits = c2w_init.detach().to(nmap.device, torch.float32).reshape(-1, 4, 4)
         # Translation (metres) and rotation (radians) get their own rates: Adam's first steps are
-        # ~lr in every coordinate, and a rotation step moves distant points by lr x their depth.
+        # ~lr in every coordinate, and a rotation step moves a point by lr x its distance from the
+        # pivot.
         rho = torch.zeros(3, device=nmap.device, requires_grad=True)
         phi = torch.zeros(3, device=nmap.device, requires_grad=True)
         opt = torch.optim.Adam(
-            [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}]
+            [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}],
+            betas=(cfg.beta1, 0.999),
         )
-        best_loss, best = float("inf"), c2w0.clone()
+        best_loss, best = float("inf"), inits[0].clone()
         iter_ms: list[float] = []
         it = 0
         # One pixel set for all iterations: the losses of different iterations are then comparable,
@@ -62,6 +71,10 @@ class Tracker:
         for p in nmap.field.parameters():
             p.requires_grad_(False)
         try:
+            c2w0 = inits[0] if len(inits) == 1 else self._best_start(nmap, frame, u, v, inits)
+            best = c2w0.clone()
+            # Rotate about the frame's median-depth point (see geometry.retract_pose).
+            pivot = float(frame.depth[frame.valid].median())
             for it in range(1, cfg.iters + 1):
                 t0 = time.perf_counter()
                 # Exponential decay to lr_final x lr: Adam's steps are ~lr in size whatever the
@@ -70,7 +83,7 @@ class Tracker:
                 for group, lr in zip(opt.param_groups, (cfg.lr, cfg.lr_rot), strict=True):
                     group["lr"] = lr * decay
                 xi = torch.cat([rho, phi])
-                c2w = retract_pose(c2w0, xi)
+                c2w = retract_pose(c2w0, xi, pivot)
                 rays = make_rays(frame, u, v, c2w)
                 loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
                 if rr.kept.numel() == 0:
@@ -90,3 +103,25 @@ class Tracker:
         if not torch.isfinite(best).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
         return TrackResult(best, best_loss, it, iter_ms)
+
+    def _best_start(
+        self,
+        nmap: NeuralMap,
+        frame: FrameData,
+        u: torch.Tensor,
+        v: torch.Tensor,
+        inits: torch.Tensor,
+    ) -> torch.Tensor:
+        """The candidate pose of inits (K, 4, 4) with the lowest loss on pixels (u, v); candidates
+        whose rays miss the map count as worst."""
+        losses = []
+        with torch.no_grad():
+            for c2w in inits:
+                loss, _, rr = nmap.ray_loss(
+                    make_rays(frame, u, v, c2w),
+                    self.loss_cfg,
+                    outlier_factor=self.cfg.outlier_factor,
+                )
+                ok = rr.kept.numel() > 0 and bool(torch.isfinite(loss))
+                losses.append(float(loss) if ok else float("inf"))
+        return inits[min(range(len(losses)), key=losses.__getitem__)]

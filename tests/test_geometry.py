@@ -1,0 +1,60 @@
+"""Rigid-body helpers of neuv_slam.geometry against independent references."""
+
+from __future__ import annotations
+
+import torch
+
+from neuv_slam.geometry import invert_pose, retract_pose, se3_exp, se3_log, skew
+
+
+def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
+    """(6,) twist (rho, phi) -> its (4, 4) Lie-algebra matrix."""
+    m = torch.zeros(4, 4, dtype=xi.dtype)
+    m[:3, :3] = skew(xi[3:])
+    m[:3, 3] = xi[:3]
+    return m
+
+
+def _twists() -> torch.Tensor:
+    gen = torch.Generator().manual_seed(0)
+    xi = torch.randn(20, 6, generator=gen, dtype=torch.float64)
+    xi[:5, 3:] *= 1e-9  # near the identity, where the closed form switches to its Taylor series
+    return xi
+
+
+def test_se3_exp_equals_the_matrix_exponential():
+    for xi in _twists():
+        assert torch.allclose(se3_exp(xi), torch.linalg.matrix_exp(_twist_matrix(xi)), atol=1e-10)
+
+
+def test_se3_log_inverts_exp():
+    xi = _twists()
+    xi[:, 3:] *= 0.9  # keep rotation angles below pi, where log is unique
+    assert torch.allclose(se3_log(se3_exp(xi)), xi, atol=1e-9)
+
+
+def test_retract_pose_is_a_camera_frame_update():
+    c2w = se3_exp(torch.tensor([1.0, -2.0, 0.5, 0.3, -0.2, 0.1], dtype=torch.float64))
+    xi = torch.tensor([0.01, 0.02, -0.03, 0.02, -0.01, 0.03], dtype=torch.float64)
+    moved = retract_pose(c2w, xi)
+    assert torch.allclose(moved, c2w @ torch.linalg.matrix_exp(_twist_matrix(xi)), atol=1e-12)
+    # A pure rotation turns about the camera centre: the centre stays where it was.
+    spin = retract_pose(c2w, torch.tensor([0, 0, 0, 0.2, -0.1, 0.3], dtype=torch.float64))
+    assert torch.allclose(spin[:3, 3], c2w[:3, 3], atol=1e-12)
+    # A pure translation moves the centre along the camera's own axes.
+    step = retract_pose(c2w, torch.tensor([0, 0, 0.1, 0, 0, 0], dtype=torch.float64))
+    assert torch.allclose(step[:3, 3], c2w[:3, 3] + 0.1 * c2w[:3, 2], atol=1e-12)
+    assert torch.allclose(invert_pose(moved) @ moved, torch.eye(4, dtype=torch.float64), atol=1e-12)
+
+
+def test_retract_pose_rotates_about_the_pivot():
+    c2w = se3_exp(torch.tensor([1.0, -2.0, 0.5, 0.3, -0.2, 0.1], dtype=torch.float64))
+    depth = 1.7
+    pivot = c2w @ torch.tensor([0.0, 0.0, depth, 1.0], dtype=torch.float64)  # world point ahead
+    spin = retract_pose(c2w, torch.tensor([0, 0, 0, 0.2, -0.1, 0.3], dtype=torch.float64), depth)
+    # The pivot keeps its camera coordinates (0, 0, depth) under a pure rotation ...
+    assert torch.allclose(invert_pose(spin) @ pivot, torch.tensor([0, 0, depth, 1.0]).double())
+    # ... the camera centre moves, and with zero rotation the update is the plain translation.
+    assert not torch.allclose(spin[:3, 3], c2w[:3, 3])
+    xi = torch.tensor([0.03, -0.01, 0.02, 0, 0, 0], dtype=torch.float64)
+    assert torch.allclose(retract_pose(c2w, xi, depth), retract_pose(c2w, xi), atol=1e-12)
