@@ -7,3 +7,6 @@ data:
   depth_scale: 5000.0
   max_time_diff: 0.02    # as TUM's associate.py
   undistort: true        # freiburg1/2 images are distorted; freiburg3 has zero coefficients (no-op)
+  # Kinect v1 depth noise grows with z^2 (several cm beyond 3 m); ElasticFusion and the Open3D peer of
+  # issue 4 cut at 3 m too. fr1_xyz, fast preset: ATE 4.42 cm with all depth, 3.93 at 4 m, 2.66 at 3 m.
+  max_depth: 3.0
