@@ -50,10 +50,19 @@ def trajectory_metrics(traj: Trajectory) -> dict | None:
     return ate(est, gt, align="rigid")
 
 
+def read_metrics(out_dir: Path) -> dict:
+    """The run folder's metrics.json ({} when there is none yet)."""
+    path = out_dir / "metrics.json"
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
 def merge_metrics(out_dir: Path, update: dict) -> dict:
     """Merge `update` into metrics.json key by key (other tools' keys are kept)."""
     path = out_dir / "metrics.json"
-    data = json.loads(path.read_text()) if path.is_file() else {}
+    data = read_metrics(out_dir)
     data.update(update)
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")

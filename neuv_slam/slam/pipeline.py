@@ -26,6 +26,7 @@ from neuv_slam.slam.outputs import (
     memory_metrics,
     merge_metrics,
     plot_trajectory,
+    read_metrics,
     save_render_plot,
     trajectory_metrics,
     write_mesh,
@@ -105,6 +106,12 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
     return psnrs
 
 
+def _view_psnr(system: SlamSystem, c2w, frame: Frame) -> float:
+    """PSNR of the map rendered at c2w (4, 4) against frame's image, all pixels, full resolution."""
+    rgb, _ = system.nmap.render_image(torch.as_tensor(c2w), frame.intrinsics)
+    return float(psnr(rgb.cpu().clamp(0, 1), torch.as_tensor(frame.rgb)))
+
+
 class _Convergence:
     """The convergence experiment: every `eval.convergence_every_s` seconds of run time, render the
     first frame's view (at its GT pose where known, so tracking error does not enter) and record its
@@ -123,8 +130,7 @@ class _Convergence:
             return 0.0
         t0 = time.perf_counter()
         pose = self.frame.c2w_gt if self.frame.c2w_gt is not None else system.traj.c2w[0]
-        rgb, _ = system.nmap.render_image(torch.as_tensor(pose), self.frame.intrinsics)
-        value = float(psnr(rgb.cpu(), torch.as_tensor(self.frame.rgb)))
+        value = _view_psnr(system, pose, self.frame)
         self.points.append({"wall_s": wall_s, "psnr": value, "frame": self.frame.index})
         self.path.write_text(json.dumps(self.points, indent=1) + "\n")
         while self.next <= wall_s:
@@ -145,7 +151,7 @@ class _SameVolume:
         self.points: list[dict] = []
         self.render_s = 0.0
         if resume:  # the frames rendered before the interruption, saved with its outputs
-            previous = _read_metrics(out_dir).get("same_volume") or {}
+            previous = read_metrics(out_dir).get("same_volume") or {}
             self.points = list(previous.get("per_frame", []))
             self.render_s = float(previous.get("render_s", 0.0))
 
@@ -156,8 +162,7 @@ class _SameVolume:
         if self.every == 0 or position % self.every:
             return 0.0
         t0 = time.perf_counter()
-        rgb, _ = system.nmap.render_image(torch.as_tensor(system.traj.c2w[-1]), frame.intrinsics)
-        value = float(psnr(rgb.cpu().clamp(0, 1), torch.as_tensor(frame.rgb)))
+        value = _view_psnr(system, system.traj.c2w[-1], frame)
         mapped = position % self.mapping_every == 0
         self.points.append({"frame": frame.index, "psnr": value, "mapped": mapped})
         dt = time.perf_counter() - t0
@@ -183,14 +188,6 @@ class _SameVolume:
             "all pixels, mean over those frames; render time excluded from the run's wall time"
             + unmapped,
         }
-
-
-def _read_metrics(out_dir: Path) -> dict:
-    path = out_dir / "metrics.json"
-    try:
-        return json.loads(path.read_text()) if path.is_file() else {}
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
 
 
 def write_run_outputs(
