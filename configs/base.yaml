@@ -70,6 +70,7 @@ mapping:
   keyframe_overlap: 0.7
   refine_poses: true
   keyframe_pixel_fraction: 0.05
+  vertex_optimizer: sparse_adam   # lazy Adam on the touched rows (adam = dense, as Vox-Fusion)
 
 slam:
   mode: sequential

@@ -7,7 +7,8 @@ original room) meet the same local structure and only the size of the hash table
 grows. One step = sample_rays + field_at_samples + render_rays + total_loss, then backward; the median of
 ``--iters`` timed steps after ``--warmup`` is reported per map and ray count, with the time of each stage
 (sampling; field query, rendering and loss; backward), plus the per-ray cost ratio largest / smallest map
-(target <= 1.5) for the whole step and for each stage. Configurations are timed round robin with the same
+(target <= 1.5) for the whole step and for each stage. The optimiser step the mapper takes after it
+(``--vertex-optimizer``, as ``mapping.vertex_optimizer``) is timed apart, as ``opt_step_ms``. Configurations are timed round robin with the same
 rays, so load from other processes on a shared machine spreads over all of them.
 
     python scripts/bench_render.py --out bench_render.json
@@ -35,6 +36,7 @@ from neuv_slam.render import LossWeights, field_at_samples, render_rays, sample_
 TILE_SPACING = 1000.0  # metres between copies: a multiple of every voxel edge, far beyond any ray
 TRUNCATION = 0.05
 FAR_MARGIN = 0.1  # metres beyond the observed depth, as tracking and mapping sample
+STAGES = ("sample_ms", "field_render_loss_ms", "backward_ms", "opt_step_ms")
 
 
 def scene_frames(indices: list[int], width: int, height: int):
@@ -91,18 +93,24 @@ def tiled_map(pts: torch.Tensor, edge: torch.Tensor, copies: int) -> HashMV:
     return m
 
 
-def make_field(m: HashMV, frame, k) -> VoxelField:
-    field = VoxelField(initial_capacity=max(1, m.num_vertices))
+def make_field(m: HashMV, frame, k, vertex_optimizer: str):
+    """The field (SDF from the frame's depth) and the mapper's optimisers for it."""
+    sparse = vertex_optimizer == "sparse_adam"
+    field = VoxelField(initial_capacity=max(1, m.num_vertices), sparse_grad=sparse)
     ids = torch.arange(m.num_vertices)
     depth, _, c2w = frame
     xyz = m.vertex_positions(ids)
     field.set_sdf(ids, sdf_from_depth(xyz, depth, k.fx, k.fy, k.cx, k.cy, c2w, TRUNCATION))
-    return field
+    vertices, decoder = [field.sdf_raw, field.feat], list(field.decoder.parameters())
+    if sparse:
+        return field, [torch.optim.SparseAdam(vertices), torch.optim.Adam(decoder)]
+    return field, [torch.optim.Adam(vertices + decoder)]
 
 
-def one_step(m, field, frame, k, n_rays: int, g: torch.Generator) -> dict:
-    """One forward + backward on n_rays random pixels: milliseconds in total and per stage, rays kept,
-    valid samples."""
+def one_step(m, field, optimizers, frame, k, n_rays: int, g: torch.Generator) -> dict:
+    """One forward + backward on n_rays random pixels, then the optimiser step: milliseconds in total
+    (forward + backward) and per stage, rays kept, valid samples. The optimisers' learning rate is 0,
+    so every configuration keeps the same field."""
     depth, rgb, c2w = frame
     pix = torch.randint(0, k.width * k.height, (n_rays,), generator=g)
     u, v = pix % k.width, pix // k.width
@@ -120,13 +128,17 @@ def one_step(m, field, frame, k, n_rays: int, g: torch.Generator) -> dict:
     forward = time.perf_counter()
     loss.backward()
     end = time.perf_counter()
-    for p in field.parameters():
-        p.grad = None
+    for opt in optimizers:
+        opt.step()
+    stepped = time.perf_counter()
+    for opt in optimizers:
+        opt.zero_grad(set_to_none=True)
     return {
         "ms": (end - start) * 1e3,
         "sample_ms": (sampled - start) * 1e3,
         "field_render_loss_ms": (forward - sampled) * 1e3,
         "backward_ms": (end - forward) * 1e3,
+        "opt_step_ms": (stepped - end) * 1e3,
         "kept": s.ray_index.numel(),
         "samples": int(s.valid.sum()),
     }
@@ -143,6 +155,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--iters", type=int, default=9)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0 = torch's default)")
+    ap.add_argument("--vertex-optimizer", choices=("sparse_adam", "adam"), default="sparse_adam")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args()
     if args.threads:
@@ -159,15 +172,21 @@ def main() -> None:
     for copies in args.copies:
         m = tiled_map(pts, edge, copies)
         assert m.num_sparse == copies * tile.num_sparse and m.num_dense == copies * tile.num_dense
-        maps[copies] = (m, make_field(m, test_frame, k))
+        field, optimizers = make_field(m, test_frame, k, args.vertex_optimizer)
+        for opt in optimizers:
+            for group in opt.param_groups:
+                group["lr"] = 0.0
+        maps[copies] = (m, field, optimizers)
     # Round robin over the configurations, so that load from other processes hits all of them alike.
     configs = [(c, n) for c in args.copies for n in args.rays]
     runs = {cfg: [] for cfg in configs}
     for it in range(args.warmup + args.iters):
         for copies, n in configs:
-            m, field = maps[copies]
+            m, field, optimizers = maps[copies]
             # The same pixels and jitter for every map at one iteration.
-            step = one_step(m, field, test_frame, k, n, torch.Generator().manual_seed(it))
+            step = one_step(
+                m, field, optimizers, test_frame, k, n, torch.Generator().manual_seed(it)
+            )
             if it >= args.warmup:
                 runs[(copies, n)].append(step)
     results = []
@@ -184,7 +203,7 @@ def main() -> None:
             "ms_per_1k_rays": round(ms / n * 1e3, 2),
             **{
                 f"{stage}_median": round(statistics.median(s[stage] for s in steps), 2)
-                for stage in ("sample_ms", "field_render_loss_ms", "backward_ms")
+                for stage in STAGES
             },
             "rays_kept_mean": round(kept, 1),
             "samples_per_kept_ray": round(statistics.mean(s["samples"] for s in steps) / kept, 1),
@@ -198,14 +217,14 @@ def main() -> None:
         )
         ratio[str(n)] = round(big["ms_per_1k_rays"] / small["ms_per_1k_rays"], 3)
         stage_ratio[str(n)] = {
-            stage: round(big[f"{stage}_median"] / small[f"{stage}_median"], 3)
-            for stage in ("sample_ms", "field_render_loss_ms", "backward_ms")
+            stage: round(big[f"{stage}_median"] / small[f"{stage}_median"], 3) for stage in STAGES
         }
     report = {
         "cpu": cpu_model(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "device": "cpu",
+        "vertex_optimizer": args.vertex_optimizer,
         "scene": f"synthetic seed 0, frames {alloc} at {args.width}x{args.height}",
         "ray_frame": between,
         "iters": args.iters,

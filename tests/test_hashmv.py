@@ -305,6 +305,22 @@ def test_voxel_vertex_ids_gathers_each_level():
             m.voxel_vertex_ids(torch.tensor(bad_level), torch.tensor(bad_id))
 
 
+def test_voxel_vertex_rows_is_a_compact_form_of_voxel_vertex_ids():
+    g = torch.Generator().manual_seed(12)
+    m = HashMV(V)
+    m.allocate(jittered_points(g, 300, 4), torch.rand(300, generator=g) < 0.5)
+    # Many repeats, as one entry per sample along rays, over both levels.
+    level = torch.randint(0, 2, (500,), generator=g)
+    n_at = torch.where(level == 1, m.num_dense, m.num_sparse)
+    vid = (torch.rand(500, generator=g) * n_at).long()
+    rows, local = m.voxel_vertex_rows(level, vid)
+    full = m.voxel_vertex_ids(level, vid)
+    assert torch.equal(rows[local], full)
+    assert torch.equal(rows, torch.tensor(sorted(set(full.reshape(-1).tolist()))))
+    with pytest.raises(ValueError, match="not an allocated voxel"):
+        m.voxel_vertex_rows(torch.tensor([1]), torch.tensor([m.num_dense]))
+
+
 # -- persistence, growth, devices ---------------------------------------------------------------------
 def test_state_dict_round_trip():
     g = torch.Generator().manual_seed(11)

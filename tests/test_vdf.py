@@ -80,6 +80,62 @@ def test_query_color_is_decoder_of_interpolated_feature_and_gradcheck():
 
 
 @pytest.mark.parametrize("activation", ["post", "pre", "none"])
+@pytest.mark.parametrize("compact", [False, True])
+def test_sparse_grad_matches_dense_values_and_gradients(activation, compact):
+    # The dense field is the reference: same values, and the sparse gradient is the dense one.
+    dense, sparse = _field(activation), _field(activation)
+    sparse.sparse_grad = True
+    g = torch.Generator().manual_seed(3)
+    ids = torch.randint(0, 10, (40, 8), generator=g)  # rows 10.. untouched
+    uvw = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    rows, local = torch.unique(ids, return_inverse=True)
+    args = (local, uvw, rows) if compact else (ids, uvw)
+    assert sparse.records_sparse and not dense.records_sparse
+    w = torch.rand(40, 4, generator=g, dtype=torch.float64)
+    for f, a in ((dense, (ids, uvw)), (sparse, args)):
+        s, c = f.query(*a)
+        (s @ w[:, 0] + (c * w[:, 1:]).sum()).backward()
+    assert sparse.sdf_raw.grad.is_sparse and sparse.feat.grad.is_sparse
+    for name in ("sdf_raw", "feat"):
+        got = getattr(sparse, name).grad.to_dense()
+        torch.testing.assert_close(got, getattr(dense, name).grad)
+        assert bool((got[10:] == 0).all())
+    for pd, ps in zip(dense.decoder.parameters(), sparse.decoder.parameters(), strict=True):
+        torch.testing.assert_close(ps.grad, pd.grad)
+    with torch.no_grad():
+        assert not sparse.records_sparse
+        torch.testing.assert_close(sparse.query_sdf(*args), dense.query_sdf(ids, uvw))
+
+
+def test_sparse_adam_state_follows_growth():
+    # SparseAdam keeps dense moment tensors; growth pads them as it does Adam's, and the old rows then
+    # move exactly as without growth.
+    a, b = _field(cap=8), _field(cap=8)
+    for f in (a, b):
+        f.sparse_grad = True
+    opt_a = torch.optim.SparseAdam([a.sdf_raw, a.feat], lr=0.05)
+    opt_b = torch.optim.SparseAdam([b.sdf_raw, b.feat], lr=0.05)
+    ids = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 7]] * 3)
+    uvw = torch.rand(3, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+
+    def step(f, opt):
+        opt.zero_grad()
+        s, c = f.query(ids, uvw)
+        (s.pow(2).sum() + c.sum()).backward()
+        opt.step()
+
+    step(a, opt_a)
+    step(b, opt_b)
+    assert a.ensure_capacity(20, opt_a) and a.capacity == 32
+    assert opt_a.state[a.sdf_raw]["exp_avg"].shape == (32, 1)
+    for _ in range(2):
+        step(a, opt_a)
+        step(b, opt_b)
+    torch.testing.assert_close(a.sdf_raw[:8].detach(), b.sdf_raw.detach())
+    torch.testing.assert_close(a.feat[:8].detach(), b.feat.detach())
+
+
+@pytest.mark.parametrize("activation", ["post", "pre", "none"])
 def test_set_sdf_reproduced_at_corners(activation):
     f = _field(activation, cap=8)
     target = torch.tensor([0.3, -0.2, 0.0, 0.05, -0.9, 0.7, 0.1, -0.01], dtype=torch.float64)

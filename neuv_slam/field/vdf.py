@@ -68,6 +68,11 @@ class VoxelField(nn.Module):
     Parameters ``sdf_raw: (capacity, 1)`` and ``feat: (capacity, F)``; rows are vertex ids of the map.
     The capacity grows by doubling (``ensure_capacity``); row ``i`` is meaningful once the map has
     allocated vertex ``i``.
+
+    ``sparse_grad``: while autograd records, ``sdf_raw``/``feat`` are read with ``F.embedding(...,
+    sparse=True)``, so their gradients are sparse COO tensors over the rows a batch touched (for
+    ``torch.optim.SparseAdam``) instead of dense (capacity, C) tensors: backward and optimiser step
+    then cost O(batch), not O(map).
     """
 
     def __init__(
@@ -80,6 +85,7 @@ class VoxelField(nn.Module):
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
         feat_init_std: float = 1e-2,
+        sparse_grad: bool = False,
     ) -> None:
         super().__init__()
         if activation not in _ACTIVATIONS:
@@ -90,6 +96,7 @@ class VoxelField(nn.Module):
             raise ValueError(f"VoxelField: initial_capacity must be >= 1, got {initial_capacity}")
         self.activation = activation
         self.feature_dim = feature_dim
+        self.sparse_grad = sparse_grad
         self.feat_init_std = feat_init_std
         self.sdf_raw = nn.Parameter(torch.zeros(initial_capacity, 1, device=device, dtype=dtype))
         self.feat = nn.Parameter(
@@ -125,7 +132,9 @@ class VoxelField(nn.Module):
         )
         return True
 
-    def _check_query(self, vertex_ids: torch.Tensor, uvw: torch.Tensor) -> None:
+    def _check_query(
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None
+    ) -> None:
         if vertex_ids.dim() != 2 or vertex_ids.shape[1] != 8 or vertex_ids.dtype != torch.int64:
             raise ValueError(
                 "VoxelField.query: vertex_ids must be (N, 8) int64, got shape "
@@ -135,34 +144,63 @@ class VoxelField(nn.Module):
             raise ValueError(
                 f"VoxelField.query: uvw must be ({vertex_ids.shape[0]}, 3), got {tuple(uvw.shape)}"
             )
+        if rows is not None and (rows.dim() != 1 or rows.dtype != torch.int64):
+            raise ValueError(
+                f"VoxelField.query: rows must be (U,) int64, got shape {tuple(rows.shape)} "
+                f"dtype {rows.dtype}"
+            )
 
-    def query_sdf(self, vertex_ids: torch.Tensor, uvw: torch.Tensor) -> torch.Tensor:
+    @property
+    def records_sparse(self) -> bool:
+        """Whether a query now records sparse gradients for the vertex parameters (callers then pass
+        the compact ``rows`` form, which keeps the gradient's row count at the batch's)."""
+        return self.sparse_grad and self.sdf_raw.requires_grad and torch.is_grad_enabled()
+
+    def _table(
+        self, param: nn.Parameter, vertex_ids: torch.Tensor, rows: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(values, ids): a per-vertex table and ids into it with values[ids] == param[global ids]."""
+        sparse = self.records_sparse and param.requires_grad
+        if rows is None:
+            if not sparse:
+                return param, vertex_ids
+            rows, vertex_ids = torch.unique(vertex_ids, return_inverse=True)
+        if sparse:
+            return nn.functional.embedding(rows, param, sparse=True), vertex_ids
+        return param.index_select(0, rows), vertex_ids
+
+    def query_sdf(
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Activated SDF at points.
 
         vertex_ids: (N, 8) int64 ids of each point's voxel corners (each < capacity; not range-checked
-        here, this is the rendering hot path). uvw: (N, 3) local coordinates in [0, 1].
-        Returns (N,) SDF in metres, differentiable to ``sdf_raw`` and ``uvw``.
+        here, this is the rendering hot path), or with ``rows`` (U,) int64 vertex ids, indices into
+        rows (the compact form of ``HashMV.voxel_vertex_rows``). uvw: (N, 3) local coordinates in
+        [0, 1]. Returns (N,) SDF in metres, differentiable to ``sdf_raw`` and ``uvw``.
         """
-        self._check_query(vertex_ids, uvw)
+        self._check_query(vertex_ids, uvw, rows)
         uvw = uvw.to(self.sdf_raw.dtype)
+        table, ids = self._table(self.sdf_raw, vertex_ids, rows)
         if self.activation == "pre":
-            return interpolate_corners(
-                torch.tanh(self.sdf_raw.index_select(0, vertex_ids.reshape(-1)).reshape(-1, 8, 1)),
-                uvw,
-            )[:, 0]
-        s = interpolate(self.sdf_raw, vertex_ids, uvw)[:, 0]
+            corners = table.index_select(0, ids.reshape(-1)).reshape(-1, 8, 1)
+            return interpolate_corners(torch.tanh(corners), uvw)[:, 0]
+        s = interpolate(table, ids, uvw)[:, 0]
         return torch.tanh(s) if self.activation == "post" else s
 
-    def query_color(self, vertex_ids: torch.Tensor, uvw: torch.Tensor) -> torch.Tensor:
-        """Decoded colour at points: vertex_ids (N, 8) int64, uvw (N, 3). Returns (N, 3) RGB in [0, 1]."""
-        self._check_query(vertex_ids, uvw)
-        return self.decoder(interpolate(self.feat, vertex_ids, uvw.to(self.feat.dtype)))
+    def query_color(
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Decoded colour at points given as in ``query_sdf``. Returns (N, 3) RGB in [0, 1]."""
+        self._check_query(vertex_ids, uvw, rows)
+        table, ids = self._table(self.feat, vertex_ids, rows)
+        return self.decoder(interpolate(table, ids, uvw.to(self.feat.dtype)))
 
     def query(
-        self, vertex_ids: torch.Tensor, uvw: torch.Tensor
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """SDF (N,) metres and RGB (N, 3) in [0, 1] at points given as in ``query_sdf``."""
-        return self.query_sdf(vertex_ids, uvw), self.query_color(vertex_ids, uvw)
+        return self.query_sdf(vertex_ids, uvw, rows), self.query_color(vertex_ids, uvw, rows)
 
     def query_points(
         self, hmv: HashMV, points: torch.Tensor

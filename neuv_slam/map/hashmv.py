@@ -269,6 +269,22 @@ class HashMV:
         self._check_voxels(level, voxel_id, "voxel_vertex_ids")
         return self._index.vertices_at(2 * voxel_id + level)
 
+    def voxel_vertex_rows(
+        self, level: torch.Tensor, voxel_id: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The corner vertex ids of these voxels in compact form: rows[local] == voxel_vertex_ids.
+
+        level, voxel_id: (N,) int64 as in ``voxel_vertex_ids`` (repeats allowed: one entry per sample).
+        Returns rows (U,) int64, the distinct vertex ids, ascending; local (N, 8) int64 indices into
+        rows. Training gathers only these U rows, so its cost follows the batch, not the map.
+        Deduplicating voxels before vertices keeps the sort at (voxels touched x 8), not (N x 8).
+        """
+        level, voxel_id = level.to(self.device), voxel_id.to(self.device)
+        self._check_voxels(level, voxel_id, "voxel_vertex_rows")
+        voxels, per_entry = torch.unique(2 * voxel_id + level, return_inverse=True)
+        rows, per_corner = torch.unique(self._index.vertices_at(voxels), return_inverse=True)
+        return rows, per_corner[per_entry]
+
     def local_coords(
         self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
     ) -> torch.Tensor:

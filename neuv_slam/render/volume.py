@@ -39,6 +39,7 @@ __all__ = [
     "FieldQuery",
     "RenderOut",
     "SampleMap",
+    "corner_ids",
     "field_at_samples",
     "first_crossing",
     "render_rays",
@@ -67,6 +68,10 @@ class SampleMap(Protocol):
 
     def voxel_vertex_ids(self, level: torch.Tensor, voxel_id: torch.Tensor) -> torch.Tensor: ...
 
+    def voxel_vertex_rows(
+        self, level: torch.Tensor, voxel_id: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+
     def local_coords(
         self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
     ) -> torch.Tensor: ...
@@ -75,9 +80,26 @@ class SampleMap(Protocol):
 class FieldQuery(Protocol):
     """What ``field_at_samples`` needs from the field (``neuv_slam.field.VoxelField`` provides it)."""
 
+    @property
+    def records_sparse(self) -> bool: ...
+
     def query(
-        self, vertex_ids: torch.Tensor, uvw: torch.Tensor
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+def corner_ids(
+    hmv: SampleMap, field: FieldQuery, level: torch.Tensor, voxel_id: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The corner vertex ids of samples' voxels, as the field's query takes them.
+
+    level, voxel_id: (N,) int64. Returns (ids (N, 8) int64, rows): global vertex ids and None, or, while
+    the field records sparse gradients, the compact form (indices into rows (U,) int64).
+    """
+    if field.records_sparse:
+        rows, ids = hmv.voxel_vertex_rows(level, voxel_id)
+        return ids, rows
+    return hmv.voxel_vertex_ids(level, voxel_id), None
 
 
 def field_at_samples(
@@ -90,9 +112,9 @@ def field_at_samples(
     """
     v = samples.valid
     level, vid = samples.level[v], samples.voxel_id[v]
-    ids = hmv.voxel_vertex_ids(level, vid)
+    ids, rows = corner_ids(hmv, field, level, vid)
     uvw = hmv.local_coords(samples.points[v], level, vid)
-    s, c = field.query(ids, uvw)
+    s, c = field.query(ids, uvw, rows)
     sdf = s.new_zeros(v.shape).index_put((v,), s)
     rgb = c.new_zeros((*v.shape, 3)).index_put((v,), c)
     return sdf, rgb

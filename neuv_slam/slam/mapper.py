@@ -83,17 +83,21 @@ class Mapper:
         self.keyframes: list[Keyframe] = []
         self.frames_since_kf = 0
         self.iter_ms: list[float] = []
-        self.optimizer = self._make_optimizer()
+        self.optimizers = self._make_optimizers()
 
-    def _make_optimizer(self) -> torch.optim.Adam:
+    def _make_optimizers(self) -> list[torch.optim.Optimizer]:
+        """The field's optimisers; the first holds ``sdf_raw`` and ``feat`` (it follows their growth).
+        With sparse vertex gradients (``mapping.vertex_optimizer: sparse_adam``) the vertices get
+        SparseAdam and the decoder its own dense Adam."""
         f = self.nmap.field
-        return torch.optim.Adam(
-            [
-                {"params": [f.sdf_raw], "lr": self.cfg.lr_field},
-                {"params": [f.feat], "lr": self.cfg.lr_feature},
-                {"params": list(f.decoder.parameters()), "lr": self.cfg.lr_decoder},
-            ]
-        )
+        vertices = [
+            {"params": [f.sdf_raw], "lr": self.cfg.lr_field},
+            {"params": [f.feat], "lr": self.cfg.lr_feature},
+        ]
+        decoder = {"params": list(f.decoder.parameters()), "lr": self.cfg.lr_decoder}
+        if f.sparse_grad:
+            return [torch.optim.SparseAdam(vertices), torch.optim.Adam([decoder])]
+        return [torch.optim.Adam([*vertices, decoder])]
 
     def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
         h, w = frame.depth.shape
@@ -121,7 +125,7 @@ class Mapper:
         first = not self.keyframes
         c2w = c2w.detach().to(self.nmap.device, torch.float32)
         coverage = 0.0 if first else self.nmap.coverage(frame, c2w, self.map_cfg.point_stride)
-        self.nmap.integrate(frame, c2w, self.map_cfg.point_stride, self.optimizer)
+        self.nmap.integrate(frame, c2w, self.map_cfg.point_stride, self.optimizers[0])
         window = self._window()
         refine = self.cfg.refine_poses and not first
         xi_cur = torch.zeros(6, device=c2w.device, requires_grad=refine)
@@ -142,11 +146,13 @@ class Mapper:
                 pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(c2w.device)
                 batches.append(kf.rays(pick, pose))
             loss, _, _ = self.nmap.ray_loss(concat_rays(batches), self.loss_cfg, jitter=self.gen)
-            self.optimizer.zero_grad(set_to_none=True)
+            for opt in self.optimizers:
+                opt.zero_grad(set_to_none=True)
             if pose_opt is not None:
                 pose_opt.zero_grad(set_to_none=True)
             loss.backward()
-            self.optimizer.step()
+            for opt in self.optimizers:
+                opt.step()
             if pose_opt is not None:
                 pose_opt.step()
             self.iter_ms.append((time.perf_counter() - t0) * 1000)
@@ -174,7 +180,7 @@ class Mapper:
         return {
             "keyframes": [kf.to_state() for kf in self.keyframes],
             "frames_since_kf": self.frames_since_kf,
-            "optimizer": self.optimizer.state_dict(),
+            "optimizers": [opt.state_dict() for opt in self.optimizers],
             "gen": self.gen.get_state(),
             "iter_ms": list(self.iter_ms),
         }
@@ -182,7 +188,14 @@ class Mapper:
     def load_state_dict(self, state: dict) -> None:
         self.keyframes = [Keyframe(**kf) for kf in state["keyframes"]]
         self.frames_since_kf = state["frames_since_kf"]
-        self.optimizer = self._make_optimizer()
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizers = self._make_optimizers()
+        if len(state["optimizers"]) != len(self.optimizers):
+            raise ValueError(
+                f"Mapper.load_state_dict: the checkpoint holds {len(state['optimizers'])} field "
+                f"optimiser(s), this config builds {len(self.optimizers)} (was it written with "
+                "another mapping.vertex_optimizer?)"
+            )
+        for opt, saved in zip(self.optimizers, state["optimizers"], strict=True):
+            opt.load_state_dict(saved)
         self.gen.set_state(state["gen"])
         self.iter_ms = list(state["iter_ms"])

@@ -17,7 +17,7 @@ from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, total_loss
 from neuv_slam.render.sampling import RaySamples, sample_rays
-from neuv_slam.render.volume import RenderOut, first_crossing, render_rays
+from neuv_slam.render.volume import RenderOut, corner_ids, first_crossing, render_rays
 from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
@@ -60,6 +60,7 @@ class NeuralMap:
             activation=cfg.field.sdf_activation,
             initial_capacity=cfg.map.initial_capacity,
             device=device,
+            sparse_grad=cfg.mapping.vertex_optimizer == "sparse_adam",
         )
         return cls(hmv, field, cfg.render, cfg.field.sdf_init)
 
@@ -162,9 +163,9 @@ class NeuralMap:
         points = o + t[valid][:, None] * d
         level = samples.level[valid]
         vid = samples.voxel_id[valid]
-        ids = self.hmv.voxel_vertex_ids(level, vid)
+        ids, rows = corner_ids(self.hmv, self.field, level, vid)
         uvw = self.hmv.local_coords(points, level, vid)
-        sdf = t.new_zeros(t.shape).index_put((valid,), self.field.query_sdf(ids, uvw))
+        sdf = t.new_zeros(t.shape).index_put((valid,), self.field.query_sdf(ids, uvw, rows))
         band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
         colour, crossing = valid, None
         if band is not None:
@@ -177,7 +178,7 @@ class NeuralMap:
             colour = valid & (near_band | ~found[:, None])
         pick = colour[valid]
         rgb_valid = t.new_zeros(pick.shape[0], 3)
-        rgb_valid[pick] = self.field.query_color(ids[pick], uvw[pick])
+        rgb_valid[pick] = self.field.query_color(ids[pick], uvw[pick], rows)
         rgb = t.new_zeros(*t.shape, 3).index_put((valid,), rgb_valid)
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
         out = render_rays(

@@ -1,0 +1,50 @@
+"""Mapper: the sparse vertex optimiser against dense Adam, and checkpoints naming the optimiser."""
+
+from __future__ import annotations
+
+import pytest
+import slam_fixtures as sf
+import torch
+
+from neuv_slam.datasets import make_dataset
+from neuv_slam.slam.system import SlamSystem
+
+
+def _mapped(cache, optimizer: str, iters: int) -> SlamSystem:
+    cfg = sf.slam_config(
+        cache, f"mapping.vertex_optimizer={optimizer}", f"mapping.first_iters={iters}"
+    )
+    torch.manual_seed(0)  # the feature initialisation draws from the global generator
+    system = SlamSystem(cfg, "cpu")
+    if optimizer == "sparse_adam":
+        # SparseAdam adds eps before its bias correction, Adam after: at step 1 Adam's eps equals
+        # SparseAdam's eps / sqrt(1 - beta2). Matching them makes the first steps comparable also on
+        # rows whose gradient is as small as eps.
+        for group in system.mapper.optimizers[0].param_groups:
+            group["eps"] *= (1.0 - group["betas"][1]) ** 0.5
+    frame = make_dataset(cfg.data)[0]
+    system.mapper.step(system.to_device(frame), torch.as_tensor(frame.c2w_gt).float())
+    return system
+
+
+def test_first_sparse_adam_step_equals_dense_adam(tmp_path_factory):
+    # Adam's first step moves a row by -lr * g / (|g| + eps): a row without gradient stays put, so the
+    # lazy (sparse) and the dense optimiser must agree after one iteration, through the compact gather,
+    # the sparse gradient and SparseAdam. Later steps differ in the momentum of rows outside a batch.
+    cache = sf.scene_cache(tmp_path_factory)
+    sparse, dense = (_mapped(cache, opt, 1).nmap.field for opt in ("sparse_adam", "adam"))
+    assert sparse.sparse_grad and not dense.sparse_grad
+    for name in ("sdf_raw", "feat"):
+        moved = getattr(dense, name) != getattr(_mapped(cache, "adam", 0).nmap.field, name)
+        assert int(moved.any(dim=1).sum()) > 100  # the step touched many rows
+        torch.testing.assert_close(getattr(sparse, name), getattr(dense, name), atol=1e-6, rtol=0)
+    for ps, pd in zip(sparse.decoder.parameters(), dense.decoder.parameters(), strict=True):
+        torch.testing.assert_close(ps, pd, atol=1e-6, rtol=0)
+
+
+def test_checkpoint_of_another_vertex_optimizer_is_refused(tmp_path_factory):
+    cache = sf.scene_cache(tmp_path_factory)
+    state = _mapped(cache, "sparse_adam", 1).mapper.state_dict()
+    dense = SlamSystem(sf.slam_config(cache, "mapping.vertex_optimizer=adam"), "cpu")
+    with pytest.raises(ValueError, match="vertex_optimizer"):
+        dense.mapper.load_state_dict(state)
