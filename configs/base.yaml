@@ -42,6 +42,7 @@ loss:
   depth: 1.0
   sdf: 5000.0
   free_space: 10.0
+  depth_noise_power: 0.0   # 2 = weight rays by 1 / depth^2 (structured-light noise), see configs/tum
 
 tracking:
   iters: 30
@@ -70,7 +71,7 @@ mapping:
   keyframe_overlap: 0.7
   refine_poses: true
   keyframe_pixel_fraction: 0.05
-  vertex_optimizer: sparse_adam   # lazy Adam on the touched rows (adam = dense, as Vox-Fusion)
+  vertex_optimizer: adam   # dense, as Vox-Fusion (sparse_adam: lazy Adam on the touched rows)
 
 slam:
   mode: sequential

@@ -142,6 +142,9 @@ class LossConfig:
     depth: float = 1.0  # weight of the depth L1 loss
     sdf: float = 5000.0  # weight of the SDF loss inside the truncation band
     free_space: float = 10.0  # weight of the free-space loss in front of the band
+    # Depth and SDF terms of a ray weighted by (observed distance)^-p, mean 1 over the batch
+    # (render/losses.depth_noise_weights); 2 matches structured-light noise (sigma ~ z^2); 0 = off.
+    depth_noise_power: float = 0.0
 
 
 @dataclass
@@ -178,7 +181,7 @@ class MappingConfig:
     # Optimiser of the vertex SDF values and features. sparse_adam: torch.optim.SparseAdam on the
     # rows a batch touched (lazy Adam: unseen vertices keep their values and moments; cost follows
     # the batch). adam: dense Adam over every allocated vertex, as Vox-Fusion (cost follows the map).
-    vertex_optimizer: Literal["sparse_adam", "adam"] = "sparse_adam"
+    vertex_optimizer: Literal["sparse_adam", "adam"] = "adam"
     device: str | None = None  # mapper device (None = top-level device)
 
 
@@ -286,6 +289,12 @@ def _validate(cfg: Config) -> None:
     check(0 < t.lr_final <= 1, "tracking.lr_final", "in (0, 1]", t.lr_final)
     check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
     check(cfg.slam.max_lag >= 1, "slam.max_lag", ">= 1", cfg.slam.max_lag)
+    check(
+        cfg.loss.depth_noise_power >= 0,
+        "loss.depth_noise_power",
+        ">= 0 (0 = off)",
+        cfg.loss.depth_noise_power,
+    )
     check(cfg.output.mesh_spacing > 0, "output.mesh_spacing", "> 0 metres", cfg.output.mesh_spacing)
     # The mesh lattice is the dense one (voxel_size / 2) even with map.multires=false; checked here
     # so a bad pair fails at start-up, not after the whole run.

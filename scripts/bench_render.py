@@ -155,7 +155,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--iters", type=int, default=9)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0 = torch's default)")
-    ap.add_argument("--vertex-optimizer", choices=("sparse_adam", "adam"), default="sparse_adam")
+    ap.add_argument("--vertex-optimizer", choices=("sparse_adam", "adam"), default="adam")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args()
     if args.threads:

@@ -180,6 +180,7 @@ def test_wrong_type_from_set_names_override(tmp_path):
         ("tracking.lr_rot=0", "tracking.lr_rot"),
         ("tracking.beta1=1.0", "tracking.beta1"),
         ("tracking.lr_final=0", "tracking.lr_final"),
+        ("loss.depth_noise_power=-1", "loss.depth_noise_power"),
         ("eval.same_volume_every=-1", "eval.same_volume_every"),
         ("map.voxel_size=0.1", "output.mesh_spacing"),  # 2 cm does not divide the 5 cm lattice
     ],

@@ -9,6 +9,7 @@ from neuv_slam.render.losses import (
     LossWeights,
     color_l1,
     depth_l1,
+    depth_noise_weights,
     free_space_loss,
     sdf_loss,
     total_loss,
@@ -100,6 +101,44 @@ def test_total_loss_weights_parts_and_gradients():
     assert bool((color.grad[1] == 0).all()) and float(depth.grad[1]) == 0.0
     assert float(depth.grad[0]) == pytest.approx(1.0)  # d|D - D_gt| / dD for D > D_gt
     assert bool(sdf.grad[0, 3] == 0)  # padding
+
+
+def test_depth_noise_weights_by_hand():
+    sdf, t, valid, depth_gt = _samples()
+    # Rays at 1 m and 2 m, power 2: raw weights 1 and 1/4, normalised to mean 1 -> 1.6 and 0.4.
+    w = depth_noise_weights(depth_gt, 2.0)
+    torch.testing.assert_close(w, torch.tensor([1.6, 0.4], dtype=F64))
+    torch.testing.assert_close(depth_noise_weights(depth_gt, 0.0), torch.ones(2, dtype=F64))
+    # Invalid depth and masked rays get 0 and leave the others' mean at 1; below 0.3 m counts as 0.3.
+    gt3 = torch.tensor([0.1, 0.6, 0.0, 1.2], dtype=F64)
+    w3 = depth_noise_weights(gt3, 1.0, torch.tensor([True, True, True, False]))
+    raw = torch.tensor([1 / 0.3, 1 / 0.6], dtype=F64)
+    torch.testing.assert_close(w3, torch.cat([raw / raw.mean(), torch.zeros(2, dtype=F64)]))
+    # The weighted terms, ray by ray: depth |D - D_gt| and the SDF per-ray mean, each times its weight.
+    depth = torch.tensor([1.02, 1.9], dtype=F64)
+    got = depth_l1(depth, depth_gt, ray_weight=w)
+    assert math.isclose(float(got), (1.6 * 0.02 + 0.4 * 0.1) / 2, rel_tol=1e-9)
+    ray0 = ((0.02 - 0.05) ** 2 + (-0.1 + 0.05) ** 2) / 2
+    ray1 = ((0.0 - 0.05) ** 2 + 0.0) / 2
+    got = sdf_loss(sdf, t, valid, depth_gt, ST, ray_weight=w)
+    assert math.isclose(float(got), (1.6 * ray0 + 0.4 * ray1) / 2, rel_tol=1e-12)
+    # total_loss applies the same weights to both terms.
+    ok = torch.ones(2, dtype=torch.bool)
+    render = RenderOut(depth, torch.zeros(2, 3, dtype=F64), torch.zeros(2, 4, dtype=F64), ok, ok)
+    _, parts = total_loss(
+        render,
+        sdf,
+        t,
+        valid,
+        torch.zeros(2, 3, dtype=F64),
+        depth_gt,
+        ST,
+        LossWeights(depth_noise_power=2.0),
+    )
+    assert math.isclose(float(parts["depth"]), (1.6 * 0.02 + 0.4 * 0.1) / 2, rel_tol=1e-9)
+    assert math.isclose(float(parts["sdf"]), (1.6 * ray0 + 0.4 * ray1) / 2, rel_tol=1e-12)
+    with pytest.raises(ValueError, match="power"):
+        depth_noise_weights(depth_gt, -1.0)
 
 
 def test_gradients_match_finite_differences():

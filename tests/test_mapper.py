@@ -48,3 +48,16 @@ def test_checkpoint_of_another_vertex_optimizer_is_refused(tmp_path_factory):
     dense = SlamSystem(sf.slam_config(cache, "mapping.vertex_optimizer=adam"), "cpu")
     with pytest.raises(ValueError, match="vertex_optimizer"):
         dense.mapper.load_state_dict(state)
+
+
+def test_checkpoint_from_before_the_vertex_optimizer_key_loads(tmp_path_factory):
+    # Run folders written before mapping.vertex_optimizer stored the one dense Adam as "optimizer".
+    cache = sf.scene_cache(tmp_path_factory)
+    state = _mapped(cache, "adam", 2).mapper.state_dict()
+    state["optimizer"] = state.pop("optimizers")[0]
+    system = SlamSystem(sf.slam_config(cache, "mapping.vertex_optimizer=adam"), "cpu")
+    system.mapper.load_state_dict(state)
+    want = state["optimizer"]["state"]
+    got = system.mapper.optimizers[0].state_dict()["state"]
+    assert got.keys() == want.keys()
+    torch.testing.assert_close(got[0]["exp_avg"], want[0]["exp_avg"])

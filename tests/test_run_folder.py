@@ -120,7 +120,7 @@ def test_mesh_is_coloured(run_dir):
 def test_checkpoint_reloads_the_run(run_dir):
     state = sf.final_state(run_dir)
     assert {"nmap", "mapper", "traj", "frames_done", "tracking_ms"} <= set(state)
-    assert {"keyframes", "optimizer"} <= set(state["mapper"])
+    assert {"keyframes", "optimizers"} <= set(state["mapper"])
     run = load_run(run_dir)
     np.testing.assert_array_equal(run.poses, sf.poses(run_dir))
     assert run.indices == list(range(sf.N_FRAMES)) and run.keyframe_indices[0] == 0

@@ -10,3 +10,9 @@ data:
   # Kinect v1 depth noise grows with z^2 (several cm beyond 3 m); ElasticFusion and the Open3D peer of
   # issue 4 cut at 3 m too. fr1_xyz, fast preset: ATE 4.42 cm with all depth, 3.93 at 4 m, 2.66 at 3 m.
   max_depth: 3.0
+
+loss:
+  # Within the 3 m the noise still grows 9x from 1 m: depth and SDF terms of a ray weighted by
+  # 1 / depth^2 (render/losses.depth_noise_weights). fr1_xyz, fast preset, seeds 0 / 1 / 2:
+  # ATE 2.66 / 2.75 / 2.94 cm without, 2.19 / 2.25 / 2.17 cm with (power 1: 2.41, seed 0).
+  depth_noise_power: 2.0

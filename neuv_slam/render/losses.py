@@ -9,6 +9,9 @@ rays with invalid depth are also removed from the depth, SDF and free-space term
 - depth: mean over rays with valid depth of |D - D_gt|;
 - SDF: the paper's ``1/|R| sum_rays 1/|S_r| sum_{s in S_r} (s - (D_gt - t))^2`` over the samples S_r of a ray
   inside the truncation band ``|D_gt - t| < st``; |R| counts the rays with valid depth;
+- optional per-ray weights on the depth and SDF terms (``depth_noise_weights``): a ray's terms count in
+  proportion to 1 / D_gt^p, normalised to mean 1, so that far, noisier depth pulls less (p = 2 for
+  structured-light sensors such as the Kinect, whose depth noise grows with z^2);
 - free space: mean over samples in front of the band (``t < D_gt - st``) of ``(s - st)^2``, pulling them to
   the truncation value as Vox-Fusion does.
 Empty terms are 0 (with a graph, so backward still works).
@@ -22,7 +25,19 @@ import torch
 
 from neuv_slam.render.volume import RenderOut
 
-__all__ = ["LossWeights", "color_l1", "depth_l1", "free_space_loss", "sdf_loss", "total_loss"]
+__all__ = [
+    "LossWeights",
+    "color_l1",
+    "depth_l1",
+    "depth_noise_weights",
+    "free_space_loss",
+    "sdf_loss",
+    "total_loss",
+]
+
+# Weights use at least this distance: the closest depth a Kinect-type sensor returns is ~0.5 m, and
+# without a floor one wrong near return would take most of the batch's weight.
+_NOISE_MIN_DEPTH = 0.3
 
 
 @dataclass(frozen=True)
@@ -33,6 +48,7 @@ class LossWeights:
     depth: float = 1.0
     sdf: float = 5000.0
     free_space: float = 10.0
+    depth_noise_power: float = 0.0  # p of depth_noise_weights (0 = every ray alike, the paper's)
 
 
 def _ray_mask(mask: torch.Tensor | None, n: int, device: torch.device) -> torch.Tensor:
@@ -73,19 +89,42 @@ def color_l1(
     return _masked_mean((color - color_gt).abs(), m[:, None])
 
 
-def depth_l1(
-    depth: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor | None = None
+def depth_noise_weights(
+    depth_gt: torch.Tensor, power: float, mask: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """depth, depth_gt: (R,) metres along the ray (depth_gt 0 = invalid); mask: (R,) bool or None.
+    """Per-ray weights max(D_gt, 0.3 m)^-power, normalised to mean 1 over the masked rays with valid depth.
 
-    Returns () mean |depth - depth_gt| over the rays with valid observed depth.
+    depth_gt: (R,) metres along the ray, 0 = invalid; power >= 0; mask: (R,) bool or None.
+    Returns (R,) weights (0 on invalid or masked rays; all 1 there for power 0). Not differentiable.
+    """
+    if depth_gt.dim() != 1:
+        raise ValueError(f"depth_noise_weights: depth_gt must be (R,), got {tuple(depth_gt.shape)}")
+    if not power >= 0:
+        raise ValueError(f"depth_noise_weights: power must be >= 0, got {power}")
+    m = _ray_mask(mask, depth_gt.shape[0], depth_gt.device) & (depth_gt > 0)
+    w = depth_gt.detach().clamp_min(_NOISE_MIN_DEPTH) ** -power
+    w = torch.where(m, w, torch.zeros_like(w))
+    return w / (w.sum() / m.sum().clamp_min(1)).clamp_min(1e-12)
+
+
+def depth_l1(
+    depth: torch.Tensor,
+    depth_gt: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    ray_weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """depth, depth_gt: (R,) metres along the ray (depth_gt 0 = invalid); mask: (R,) bool or None;
+    ray_weight: (R,) or None (all 1).
+
+    Returns () mean of ray_weight x |depth - depth_gt| over the rays with valid observed depth.
     """
     if depth.dim() != 1 or depth_gt.shape != depth.shape:
         raise ValueError(
             f"depth_l1: expected two (R,) tensors, got {tuple(depth.shape)}, {tuple(depth_gt.shape)}"
         )
     m = _ray_mask(mask, depth.shape[0], depth.device) & (depth_gt > 0)
-    return _masked_mean((depth - depth_gt).abs(), m)
+    residual = (depth - depth_gt).abs()
+    return _masked_mean(residual if ray_weight is None else residual * ray_weight, m)
 
 
 def sdf_loss(
@@ -95,11 +134,13 @@ def sdf_loss(
     depth_gt: torch.Tensor,
     truncation: float,
     mask: torch.Tensor | None = None,
+    ray_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """SDF against the observed distance inside the truncation band (the paper's per-ray mean, see above).
 
     sdf, t: (R, S) metres; valid: (R, S) bool; depth_gt: (R,) metres along the ray, 0 = invalid;
-    truncation: st metres; mask: (R,) bool or None. Returns () m^2.
+    truncation: st metres; mask: (R,) bool or None; ray_weight: (R,) or None (all 1), multiplies each
+    ray's mean. Returns () m^2.
     """
     _check_samples(sdf, t, valid, depth_gt)
     rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
@@ -107,6 +148,8 @@ def sdf_loss(
     band = valid & rays[:, None] & (target.abs() < truncation)
     sq = torch.where(band, (sdf - target) ** 2, torch.zeros_like(sdf))
     per_ray = sq.sum(dim=1) / band.sum(dim=1).clamp_min(1)
+    if ray_weight is not None:
+        per_ray = per_ray * ray_weight
     return per_ray.sum() / rays.sum().clamp_min(1)
 
 
@@ -151,10 +194,13 @@ def total_loss(
         raise ValueError(f"total_loss: truncation must be > 0 metres, got {truncation}")
     m = _ray_mask(mask, sdf.shape[0], sdf.device)
     shown = m & render.ok
+    w = None
+    if weights.depth_noise_power > 0:
+        w = depth_noise_weights(depth_gt, weights.depth_noise_power, m)
     parts = {
         "rgb": color_l1(render.color, color_gt, shown),
-        "depth": depth_l1(render.depth, depth_gt, shown),
-        "sdf": sdf_loss(sdf, t, valid, depth_gt, truncation, m),
+        "depth": depth_l1(render.depth, depth_gt, shown, w),
+        "sdf": sdf_loss(sdf, t, valid, depth_gt, truncation, m, w),
         "free_space": free_space_loss(sdf, t, valid, depth_gt, truncation, m),
     }
     loss = (

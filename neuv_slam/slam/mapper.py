@@ -189,13 +189,15 @@ class Mapper:
         self.keyframes = [Keyframe(**kf) for kf in state["keyframes"]]
         self.frames_since_kf = state["frames_since_kf"]
         self.optimizers = self._make_optimizers()
-        if len(state["optimizers"]) != len(self.optimizers):
+        # Checkpoints written before mapping.vertex_optimizer hold the one dense Adam as "optimizer".
+        saved_opts = state["optimizers"] if "optimizers" in state else [state["optimizer"]]
+        if len(saved_opts) != len(self.optimizers):
             raise ValueError(
-                f"Mapper.load_state_dict: the checkpoint holds {len(state['optimizers'])} field "
+                f"Mapper.load_state_dict: the checkpoint holds {len(saved_opts)} field "
                 f"optimiser(s), this config builds {len(self.optimizers)} (was it written with "
                 "another mapping.vertex_optimizer?)"
             )
-        for opt, saved in zip(self.optimizers, state["optimizers"], strict=True):
+        for opt, saved in zip(self.optimizers, saved_opts, strict=True):
             opt.load_state_dict(saved)
         self.gen.set_state(state["gen"])
         self.iter_ms = list(state["iter_ms"])

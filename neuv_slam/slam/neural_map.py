@@ -225,7 +225,13 @@ class NeuralMap:
             rays.rgb_gt[k],
             t_gt,
             self.render_cfg.truncation,
-            LossWeights(loss_cfg.rgb, loss_cfg.depth, loss_cfg.sdf, loss_cfg.free_space),
+            LossWeights(
+                loss_cfg.rgb,
+                loss_cfg.depth,
+                loss_cfg.sdf,
+                loss_cfg.free_space,
+                loss_cfg.depth_noise_power,
+            ),
             mask=mask,
         )
         return loss, parts, rr
