@@ -313,6 +313,20 @@ def _validate(cfg: Config) -> None:
         cfg.eval.same_volume_every,
     )
     check(cfg.eval.render_every >= 1, "eval.render_every", ">= 1", cfg.eval.render_every)
+    check(
+        cfg.eval.convergence_every_s >= 0,
+        "eval.convergence_every_s",
+        ">= 0 seconds (0 = off)",
+        cfg.eval.convergence_every_s,
+    )
+    # The convergence renders run inside the sequential loop; the two-process pipeline has none
+    # (same_volume_every is allowed there: metrics.json then says "not measured" and why).
+    check(
+        cfg.slam.mode == "sequential" or cfg.eval.convergence_every_s == 0,
+        "eval.convergence_every_s",
+        "0 with slam.mode=multiprocess (the convergence renders exist in sequential mode only)",
+        cfg.eval.convergence_every_s,
+    )
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -20,9 +20,10 @@ __all__ = ["build_parser", "evaluate", "main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     try:
-        out = evaluate(args.run_dir, args)
+        out = evaluate(args.run_dir, args, argv=argv)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

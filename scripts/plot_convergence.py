@@ -4,8 +4,8 @@
     python scripts/plot_convergence.py RUN_DIR [RUN_DIR ...] [--label NAME ...] [--out PNG]
 
 Reads RUN_DIR/convergence.json, which the pipeline writes when `eval.convergence_every_s > 0`: a
-list of {"wall_s": seconds since the run started, "psnr": dB of the fixed view, "frame": frames
-processed}.
+list of {"wall_s": seconds of run time (evaluation renders excluded, continued across --resume),
+"psnr": dB of the fixed view, "frame": the dataset index of that view}.
 Several runs are drawn on one figure (e.g. the SDF-activation variants), as the paper compares
 methods. Drawn with OpenCV, so no plotting library is needed. Default output:
 RUN_DIR/plots/convergence.png of the first run.

@@ -182,6 +182,7 @@ def test_wrong_type_from_set_names_override(tmp_path):
         ("tracking.lr_final=0", "tracking.lr_final"),
         ("loss.depth_noise_power=-1", "loss.depth_noise_power"),
         ("eval.same_volume_every=-1", "eval.same_volume_every"),
+        ("eval.convergence_every_s=-1", "eval.convergence_every_s"),
         ("map.voxel_size=0.1", "output.mesh_spacing"),  # 2 cm does not divide the 5 cm lattice
     ],
 )
@@ -189,6 +190,16 @@ def test_value_validation(tmp_path, override, key):
     c = write(tmp_path / "x.yaml", "seed: 0\n")
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         load_config(c, [override])
+
+
+def test_convergence_renders_need_sequential_mode(tmp_path):
+    c = write(tmp_path / "x.yaml", "seed: 0\n")
+    load_config(c, ["eval.convergence_every_s=2"])  # fine in the default sequential mode
+    load_config(
+        c, ["eval.same_volume_every=10", "slam.mode=multiprocess"]
+    )  # recorded as not measured
+    with pytest.raises(ConfigError, match=r"eval\.convergence_every_s.*sequential"):
+        load_config(c, ["eval.convergence_every_s=2", "slam.mode=multiprocess"])
 
 
 def test_file_errors(tmp_path):

@@ -298,6 +298,8 @@ def test_eval_run_metrics_merge_and_feed_the_tables(synthetic_run):
     # Merged: the pipeline's keys are untouched, eval's are added, the eval marker comes last.
     assert m["complete"] is True and m["timing"] == {"fps": 2.0} and m["memory"] == {"x": 1}
     assert m["eval"]["complete"] is True and list(m)[-1] == "eval"
+    # Called from Python: no command line to record, the parsed options instead.
+    assert m["eval"]["command"] is None and m["eval"]["options"]["every"] == 5
     # ATE without alignment is the known offset pattern (1 cm / 3 cm): closed forms.
     cm = offsets * 100
     assert m["ate"]["rmse_cm"] == pytest.approx(np.sqrt(np.mean(cm**2)), abs=1e-6)
@@ -364,6 +366,8 @@ def test_eval_run_pairs_dataset_ground_truth_when_traj_gt_is_missing(synthetic_r
     assert m["ate"]["gt_source"].startswith("dataset synthetic")
     assert m["ate"]["rmse_cm"] == pytest.approx(np.sqrt(np.mean((offsets * 100) ** 2)), abs=1e-6)
     assert "rendering" not in m
+    # The command that reproduces it is the script's own argv, not whatever ran the process.
+    assert m["eval"]["command"] == " ".join(["scripts/eval_run.py", *argv[1:], "--cull", "none"])
     # A trajectory from another sequence is refused, naming the pose.
     write_tum(run / "traj_est.tum", ds.timestamps + 0.5, est)
     ev = _script("eval_run")

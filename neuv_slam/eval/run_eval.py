@@ -23,7 +23,6 @@ in the run's config (data.root, eval.gt_mesh) are relative to the current direct
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -183,9 +182,16 @@ def _default_load_state(run_dir: Path, device: str):
 
 
 def evaluate(
-    run_dir: Path, args: argparse.Namespace, load_state: Callable = _default_load_state
+    run_dir: Path,
+    args: argparse.Namespace,
+    load_state: Callable = _default_load_state,
+    argv: Sequence[str] | None = None,
 ) -> dict:
-    """Compute every metric of the run and merge them into RUN_DIR/metrics.json; returns them."""
+    """Compute every metric of the run and merge them into RUN_DIR/metrics.json; returns them.
+
+    argv: the command-line arguments args were parsed from, recorded as the command that reproduces
+    the evaluation (None for a call from Python: then the parsed options are recorded instead).
+    """
     if not (run_dir / "config.yaml").is_file():
         raise ValueError(f"{run_dir}: not a run folder (no config.yaml)")
     inputs = RunInputs(run_dir)
@@ -204,7 +210,8 @@ def evaluate(
         else:
             out["rendering"] = eval_rendering(run_dir, inputs, args, stamps, est, load_state)
     out["eval"] = {  # the command as one would retype it, whoever called evaluate
-        "command": " ".join(["scripts/eval_run.py", *sys.argv[1:]]),
+        "command": None if argv is None else " ".join(["scripts/eval_run.py", *argv]),
+        "options": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "seconds": time.perf_counter() - start,
         "complete": True,

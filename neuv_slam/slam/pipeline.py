@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import signal
 import time
 from pathlib import Path
@@ -117,12 +118,18 @@ class _Convergence:
     first frame's view (at its GT pose where known, so tracking error does not enter) and record its
     PSNR against the input image, into convergence.json as [{"wall_s", "psnr", "frame"}]."""
 
-    def __init__(self, cfg: Config, dataset: RGBDDataset, out_dir: Path) -> None:
+    def __init__(
+        self, cfg: Config, dataset: RGBDDataset, out_dir: Path, wall_before: float = 0.0
+    ) -> None:
+        """wall_before: run time already spent before a resume; the points recorded until then are
+        read back from convergence.json and the next render comes at the next multiple of the period."""
         self.every = cfg.eval.convergence_every_s
-        self.next = self.every
         self.frame = dataset[0]
         self.path = out_dir / "convergence.json"
         self.points: list[dict] = []
+        if wall_before > 0 and self.path.is_file():
+            self.points = json.loads(self.path.read_text())
+        self.next = self.every * (math.floor(wall_before / self.every) + 1)
 
     def maybe_render(self, system: SlamSystem, wall_s: float) -> float:
         """Render if a checkpoint time has passed; returns the seconds it took."""
@@ -263,7 +270,9 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
     start = system.frames_done
     t0 = time.perf_counter()
     paused = 0.0  # seconds spent on evaluation renders, excluded from the run's time
-    convergence = _Convergence(cfg, dataset, out_dir) if cfg.eval.convergence_every_s > 0 else None
+    convergence = None
+    if cfg.eval.convergence_every_s > 0:
+        convergence = _Convergence(cfg, dataset, out_dir, wall_before)
     same_volume = _SameVolume(cfg, out_dir, resume)
     interrupted = False
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
