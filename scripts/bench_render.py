@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuv_slam.config import MappingConfig
 from neuv_slam.datasets.synthetic import make_scene, synthetic_intrinsics
 from neuv_slam.datasets.synthetic_scene import render_view
 from neuv_slam.eval.timing import cpu_model
@@ -32,6 +33,7 @@ from neuv_slam.field.vdf import VoxelField, sdf_from_depth
 from neuv_slam.geometry import backproject_depth, pixel_rays, transform_points
 from neuv_slam.map import HashMV, edge_mask
 from neuv_slam.render import LossWeights, field_at_samples, render_rays, sample_rays, total_loss
+from neuv_slam.slam.mapper import field_optimizers
 
 TILE_SPACING = 1000.0  # metres between copies: a multiple of every voxel edge, far beyond any ray
 TRUNCATION = 0.05
@@ -101,16 +103,15 @@ def make_field(m: HashMV, frame, k, vertex_optimizer: str):
     depth, _, c2w = frame
     xyz = m.vertex_positions(ids)
     field.set_sdf(ids, sdf_from_depth(xyz, depth, k.fx, k.fy, k.cx, k.cy, c2w, TRUNCATION))
-    vertices, decoder = [field.sdf_raw, field.feat], list(field.decoder.parameters())
-    if sparse:
-        return field, [torch.optim.SparseAdam(vertices), torch.optim.Adam(decoder)]
-    return field, [torch.optim.Adam(vertices + decoder)]
+    # Learning rate 0: the step costs what it does in the mapper, and every configuration keeps
+    # the same field.
+    still = MappingConfig(lr_field=0.0, lr_feature=0.0, lr_decoder=0.0)
+    return field, field_optimizers(field, still)
 
 
 def one_step(m, field, optimizers, frame, k, n_rays: int, g: torch.Generator) -> dict:
     """One forward + backward on n_rays random pixels, then the optimiser step: milliseconds in total
-    (forward + backward) and per stage, rays kept, valid samples. The optimisers' learning rate is 0,
-    so every configuration keeps the same field."""
+    (forward + backward) and per stage, rays kept, valid samples."""
     depth, rgb, c2w = frame
     pix = torch.randint(0, k.width * k.height, (n_rays,), generator=g)
     u, v = pix % k.width, pix // k.width
@@ -172,11 +173,7 @@ def main() -> None:
     for copies in args.copies:
         m = tiled_map(pts, edge, copies)
         assert m.num_sparse == copies * tile.num_sparse and m.num_dense == copies * tile.num_dense
-        field, optimizers = make_field(m, test_frame, k, args.vertex_optimizer)
-        for opt in optimizers:
-            for group in opt.param_groups:
-                group["lr"] = 0.0
-        maps[copies] = (m, field, optimizers)
+        maps[copies] = (m, *make_field(m, test_frame, k, args.vertex_optimizer))
     # Round robin over the configurations, so that load from other processes hits all of them alike.
     configs = [(c, n) for c in args.copies for n in args.rays]
     runs = {cfg: [] for cfg in configs}

@@ -9,11 +9,12 @@ import torch
 
 from neuv_slam.config import LossConfig, MapConfig, MappingConfig
 from neuv_slam.datasets.frame import Intrinsics
+from neuv_slam.field.vdf import VoxelField
 from neuv_slam.geometry import pixel_rays, retract_pose
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
-__all__ = ["Keyframe", "Mapper", "concat_rays"]
+__all__ = ["Keyframe", "Mapper", "concat_rays", "field_optimizers"]
 
 
 @dataclass
@@ -48,6 +49,20 @@ class Keyframe:
             "depth": self.depth,
             "intrinsics": self.intrinsics,
         }
+
+
+def field_optimizers(field: VoxelField, cfg: MappingConfig) -> list[torch.optim.Optimizer]:
+    """The mapper's optimisers of a field; the first holds ``sdf_raw`` and ``feat`` (it follows their
+    growth). With sparse vertex gradients (``mapping.vertex_optimizer: sparse_adam``) the vertices get
+    SparseAdam and the decoder its own dense Adam."""
+    vertices = [
+        {"params": [field.sdf_raw], "lr": cfg.lr_field},
+        {"params": [field.feat], "lr": cfg.lr_feature},
+    ]
+    decoder = {"params": list(field.decoder.parameters()), "lr": cfg.lr_decoder}
+    if field.sparse_grad:
+        return [torch.optim.SparseAdam(vertices), torch.optim.Adam([decoder])]
+    return [torch.optim.Adam([*vertices, decoder])]
 
 
 def concat_rays(batches: list[RayBatch]) -> RayBatch:
@@ -86,18 +101,7 @@ class Mapper:
         self.optimizers = self._make_optimizers()
 
     def _make_optimizers(self) -> list[torch.optim.Optimizer]:
-        """The field's optimisers; the first holds ``sdf_raw`` and ``feat`` (it follows their growth).
-        With sparse vertex gradients (``mapping.vertex_optimizer: sparse_adam``) the vertices get
-        SparseAdam and the decoder its own dense Adam."""
-        f = self.nmap.field
-        vertices = [
-            {"params": [f.sdf_raw], "lr": self.cfg.lr_field},
-            {"params": [f.feat], "lr": self.cfg.lr_feature},
-        ]
-        decoder = {"params": list(f.decoder.parameters()), "lr": self.cfg.lr_decoder}
-        if f.sparse_grad:
-            return [torch.optim.SparseAdam(vertices), torch.optim.Adam([decoder])]
-        return [torch.optim.Adam([*vertices, decoder])]
+        return field_optimizers(self.nmap.field, self.cfg)
 
     def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
         h, w = frame.depth.shape

@@ -6,6 +6,7 @@ reads no config beyond the sections handed to it.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -225,13 +226,7 @@ class NeuralMap:
             rays.rgb_gt[k],
             t_gt,
             self.render_cfg.truncation,
-            LossWeights(
-                loss_cfg.rgb,
-                loss_cfg.depth,
-                loss_cfg.sdf,
-                loss_cfg.free_space,
-                loss_cfg.depth_noise_power,
-            ),
+            LossWeights(**dataclasses.asdict(loss_cfg)),
             mask=mask,
         )
         return loss, parts, rr
