@@ -59,8 +59,8 @@ tracking:
 mapping:
   iters: 15
   rays: 2048
-  lr_field: 0.005
-  lr_feature: 0.02
+  lr_field: 0.01         # twice Vox-Fusion's 0.005 / 0.02, for lazy Adam (see config.py)
+  lr_feature: 0.04
   lr_decoder: 0.01
   lr_pose: 0.001
   first_iters: 100
@@ -71,7 +71,7 @@ mapping:
   keyframe_overlap: 0.7
   refine_poses: true
   keyframe_pixel_fraction: 0.05
-  vertex_optimizer: adam   # dense, as Vox-Fusion (sparse_adam: lazy Adam on the touched rows)
+  vertex_optimizer: sparse_adam   # lazy Adam on the touched rows (adam: dense, as Vox-Fusion)
 
 slam:
   mode: sequential

@@ -113,7 +113,8 @@ class MapConfig:
 @dataclass
 class FieldConfig:
     feature_dim: int = 16  # colour feature channels per vertex
-    decoder_hidden: int = 32  # hidden width of the colour MLP
+    # Hidden width of the colour MLP; 192 (the paper's 0.15 MB) was measured: docs/results.md.
+    decoder_hidden: int = 32
     decoder_layers: int = 3  # layers of the colour MLP
     sdf_activation: Literal["post", "pre", "none"] = (
         "post"  # tanh after/before interpolation, or none
@@ -166,8 +167,11 @@ class TrackingConfig:
 class MappingConfig:
     iters: int = 15  # optimisation iterations per mapping step
     rays: int = 2048  # rays sampled per iteration over the window
-    lr_field: float = 0.005  # Adam learning rate of the voxel SDF values
-    lr_feature: float = 0.02  # Adam learning rate of the voxel colour features
+    # Vertex rates are twice Vox-Fusion's (0.005, 0.02), for lazy Adam (vertex_optimizer below): a
+    # vertex moves only on the steps that touch it, where dense Adam keeps moving it on momentum.
+    # With vertex_optimizer: adam, use Vox-Fusion's rates.
+    lr_field: float = 0.01  # learning rate of the voxel SDF values
+    lr_feature: float = 0.04  # learning rate of the voxel colour features
     lr_decoder: float = 0.01  # Adam learning rate of the colour decoder
     lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
     first_iters: int = 100  # iterations on the first frame
@@ -180,8 +184,9 @@ class MappingConfig:
     keyframe_pixel_fraction: float = 0.05  # share of a keyframe's valid pixels kept for mapping
     # Optimiser of the vertex SDF values and features. sparse_adam: torch.optim.SparseAdam on the
     # rows a batch touched (lazy Adam: unseen vertices keep their values and moments; cost follows
-    # the batch). adam: dense Adam over every allocated vertex, as Vox-Fusion (cost follows the map).
-    vertex_optimizer: Literal["sparse_adam", "adam"] = "adam"
+    # the batch, so a mapping step costs the same in a room and in a building). adam: dense Adam over
+    # every allocated vertex, as Vox-Fusion (cost follows the map).
+    vertex_optimizer: Literal["sparse_adam", "adam"] = "sparse_adam"
     device: str | None = None  # mapper device (None = top-level device)
 
 

@@ -156,7 +156,12 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--iters", type=int, default=9)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0 = torch's default)")
-    ap.add_argument("--vertex-optimizer", choices=("sparse_adam", "adam"), default="adam")
+    ap.add_argument(
+        "--vertex-optimizer",
+        choices=("sparse_adam", "adam"),
+        default=MappingConfig().vertex_optimizer,
+        help="as mapping.vertex_optimizer (default: the config's default)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args()
     if args.threads:

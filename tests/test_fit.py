@@ -1,11 +1,13 @@
 """Fitting the map from scratch with GT poses on the built-in scene, judged on frames not fitted.
 
 Issue 3 asks for mean depth error < 1.5 cm and PSNR > 24 dB on held-out frames. This version of the
-system reaches about 3.5 cm and 18 dB at this size (measured: see the thresholds below): the depth
-error is dominated by the silhouettes of thin objects (table legs, a board) that a 0.1 m lattice
-cannot carve, and the colour by textures finer than the 0.1-0.2 m feature lattice (tile grout,
-checkers). The thresholds guard the level reached, so a regression fails; closing the gap to the
-issue's bar is open work.
+system reaches 3.35 cm and 18.7 dB at this size (3.77 cm and 18.1 dB with the dense vertex optimiser
+used before). The depth error is dominated by the silhouettes of thin objects (table legs, a board)
+that a 0.1 m lattice cannot carve: 3.4 % of the pixels are off by more than 5 cm, the rest by 0.6 cm
+on average, and a held-out frame fitted alone for 1500 iterations still has a mean error of 2.45 cm
+(median 0.16 cm). The colour is limited by training volume: three times the iterations give 20.5 dB,
+and that frame fitted alone reaches 26.6 dB. The thresholds guard the level reached, so a regression
+fails; closing the gap to the issue's bar is open work (docs/results.md, "Fitting test").
 """
 
 from __future__ import annotations
@@ -60,5 +62,5 @@ def test_fit_on_held_out_frames(fitted):
         psnrs.append(float(psnr(rgb, torch.as_tensor(frame.rgb))))
     print(f"held-out depth error mean {np.mean(depth_err) * 100:.2f} cm, PSNR {np.mean(psnrs):.2f}")
     assert np.mean(median_err) < 0.01  # away from silhouettes the surface is within a centimetre
-    assert np.mean(depth_err) < 0.045
-    assert np.mean(psnrs) > 16.5
+    assert np.mean(depth_err) < 0.04
+    assert np.mean(psnrs) > 17.5

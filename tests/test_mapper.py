@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import slam_fixtures as sf
 import torch
@@ -46,7 +48,7 @@ def test_checkpoint_of_another_vertex_optimizer_is_refused(tmp_path_factory):
     cache = sf.scene_cache(tmp_path_factory)
     state = _mapped(cache, "sparse_adam", 1).mapper.state_dict()
     dense = SlamSystem(sf.slam_config(cache, "mapping.vertex_optimizer=adam"), "cpu")
-    with pytest.raises(ValueError, match="vertex_optimizer"):
+    with pytest.raises(ValueError, match=re.escape("--set mapping.vertex_optimizer=sparse_adam")):
         dense.mapper.load_state_dict(state)
 
 

@@ -13,6 +13,7 @@ data:
 
 loss:
   # Within the 3 m the noise still grows 9x from 1 m: depth and SDF terms of a ray weighted by
-  # 1 / depth^2 (render/losses.depth_noise_weights). fr1_xyz, fast preset, seeds 0 / 1 / 2:
-  # ATE 2.66 / 2.75 / 2.94 cm without, 2.19 / 2.25 / 2.17 cm with (power 1: 2.41, seed 0).
+  # 1 / depth^2 (render/losses.depth_noise_weights). fr1_xyz, fast preset, seeds 0 / 1 / 2, measured
+  # with the dense vertex optimiser: ATE 2.66 / 2.75 / 2.94 cm without, 2.19 / 2.25 / 2.17 cm with
+  # (power 1: 2.41, seed 0); docs/results.md has the figures of the current defaults.
   depth_noise_power: 2.0

@@ -196,10 +196,13 @@ class Mapper:
         # Checkpoints written before mapping.vertex_optimizer hold the one dense Adam as "optimizer".
         saved_opts = state["optimizers"] if "optimizers" in state else [state["optimizer"]]
         if len(saved_opts) != len(self.optimizers):
+            # One optimiser is dense Adam over vertices and decoder; sparse_adam adds the decoder's.
+            written = "adam" if len(saved_opts) == 1 else "sparse_adam"
             raise ValueError(
                 f"Mapper.load_state_dict: the checkpoint holds {len(saved_opts)} field "
-                f"optimiser(s), this config builds {len(self.optimizers)} (was it written with "
-                "another mapping.vertex_optimizer?)"
+                f"optimiser(s), this config builds {len(self.optimizers)}: it was written with "
+                f"mapping.vertex_optimizer={written} (the default until 2026-12-15 was adam); resume "
+                f"with --set mapping.vertex_optimizer={written}"
             )
         for opt, saved in zip(self.optimizers, saved_opts, strict=True):
             opt.load_state_dict(saved)
