@@ -98,10 +98,7 @@ class Mapper:
         self.keyframes: list[Keyframe] = []
         self.frames_since_kf = 0
         self.iter_ms: list[float] = []
-        self.optimizers = self._make_optimizers()
-
-    def _make_optimizers(self) -> list[torch.optim.Optimizer]:
-        return field_optimizers(self.nmap.field, self.cfg)
+        self.optimizers = field_optimizers(self.nmap.field, self.cfg)
 
     def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
         h, w = frame.depth.shape
@@ -192,7 +189,7 @@ class Mapper:
     def load_state_dict(self, state: dict) -> None:
         self.keyframes = [Keyframe(**kf) for kf in state["keyframes"]]
         self.frames_since_kf = state["frames_since_kf"]
-        self.optimizers = self._make_optimizers()
+        self.optimizers = field_optimizers(self.nmap.field, self.cfg)
         # Checkpoints written before mapping.vertex_optimizer hold the one dense Adam as "optimizer".
         saved_opts = state["optimizers"] if "optimizers" in state else [state["optimizer"]]
         if len(saved_opts) != len(self.optimizers):
