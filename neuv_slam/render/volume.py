@@ -39,7 +39,6 @@ __all__ = [
     "FieldQuery",
     "RenderOut",
     "SampleMap",
-    "band_coverage",
     "corner_ids",
     "field_at_samples",
     "first_crossing",
@@ -155,18 +154,14 @@ def first_crossing(
         return torch.where(found, t_cross, torch.zeros_like(t_cross)), found
 
 
-def band_coverage(
+def _band_coverage(
     t: torch.Tensor,
     delta: torch.Tensor | None,
     band: float,
     t_cross: torch.Tensor,
     found: torch.Tensor,
 ) -> torch.Tensor:
-    """Fraction (R, S) of each sample's cell inside [t_cross - band, t_cross + band]; 1 without a crossing.
-
-    t, delta: (R, S) metres (delta None: a hard window on t); band: metres; t_cross, found: (R,) as
-    ``first_crossing`` returns them. A sample with coverage 0 gets weight 0 in ``render_rays``.
-    """
+    """Fraction (R, S) of each sample's cell inside [t_cross - band, t_cross + band]; 1 without a crossing."""
     lo, hi = (t_cross - band)[:, None], (t_cross + band)[:, None]
     if delta is None:
         inside = ((t >= lo) & (t <= hi)).to(t.dtype)
@@ -250,7 +245,7 @@ def render_rays(
     quad = torch.ones_like(t) if delta is None else torch.where(valid, delta, torch.zeros_like(t))
     if surface_band is not None:
         t_cross, found = first_crossing(sdf, t, valid) if crossing is None else crossing
-        quad = quad * band_coverage(t, delta, surface_band, t_cross, found)
+        quad = quad * _band_coverage(t, delta, surface_band, t_cross, found)
     used = valid & (quad > 0)
     log_w = _log_weights(sdf, truncation) + torch.log(
         torch.where(used, quad, torch.ones_like(quad))

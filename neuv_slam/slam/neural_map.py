@@ -18,13 +18,7 @@ from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, total_loss
 from neuv_slam.render.sampling import RaySamples, sample_rays
-from neuv_slam.render.volume import (
-    RenderOut,
-    band_coverage,
-    corner_ids,
-    first_crossing,
-    render_rays,
-)
+from neuv_slam.render.volume import RenderOut, corner_ids, first_crossing, render_rays
 from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
@@ -177,7 +171,14 @@ class NeuralMap:
         colour, crossing = valid, None
         if band is not None:
             crossing = first_crossing(sdf, t, valid)  # render_rays' band needs it too
-            colour = valid & (band_coverage(t, samples.delta, band, *crossing) > 0)
+            t_cross, found = crossing
+            half = 0.5 * samples.delta
+            # Inclusive edges: a superset of render_rays' band (whose edge samples weigh 0). Keep it
+            # so: the decoder's batch size changes float rounding and with it the trajectories.
+            near_band = (t + half >= (t_cross - band)[:, None]) & (
+                t - half <= (t_cross + band)[:, None]
+            )
+            colour = valid & (near_band | ~found[:, None])
         pick = colour[valid]
         rgb_valid = t.new_zeros(pick.shape[0], 3)
         rgb_valid[pick] = self.field.query_color(ids[pick], uvw[pick], rows)
