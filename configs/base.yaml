@@ -81,6 +81,7 @@ output:
   mesh_spacing: 0.02
   render_frames: 3
   save_checkpoint: true
+  retime_trajectory: false  # true: TUM poses moved from the depth to the colour timestamps
 
 eval:
   render_every: 5

@@ -202,6 +202,11 @@ class OutputConfig:
     mesh_spacing: float = 0.02  # marching-cubes grid spacing, metres
     render_frames: int = 3  # rendered-vs-real pictures saved
     save_checkpoint: bool = True  # write the map checkpoint at the end
+    # true: the trajectory files and ATE hold the tracked poses (the camera's at the depth images'
+    # times) interpolated to the colour timestamps; false: the poses as tracked, stamped with the
+    # colour timestamps, as NICE-SLAM, Vox-Fusion and the paper report TUM. Changes only datasets
+    # whose two images have different timestamps (TUM); slam/outputs.estimate_arrays.
+    retime_trajectory: bool = False
 
 
 @dataclass

@@ -83,6 +83,8 @@ def test_replica_excerpt_facts(replica_dir):
     assert f.c2w_gt.dtype == np.float64
     np.testing.assert_array_equal(f.c2w_gt, line0.reshape(4, 4))
     np.testing.assert_array_equal(ds.timestamps, np.arange(20.0))
+    np.testing.assert_array_equal(ds.depth_timestamps, ds.timestamps)  # taken together
+    assert f.depth_timestamp == f.timestamp == 0.0
 
 
 def test_replica_geometry_frames_0_and_19(replica_dir):
@@ -219,6 +221,8 @@ def test_tum_excerpt_frame_facts(tum_dir):
     f = ds[0]
     assert f.rgb.shape == (480, 640, 3) and f.depth.shape == (480, 640)
     assert f.timestamp == pytest.approx(1305031102.175304)
+    assert f.depth_timestamp == pytest.approx(1305031102.160407)  # depth.txt's first line
+    assert ds[5].depth_timestamp == ds.depth_timestamps[5]
     assert 0.9 <= float(np.median(f.depth[f.depth > 0])) <= 1.5
     assert (f.depth == 0).mean() < 0.5  # holes exist but are a minority
 

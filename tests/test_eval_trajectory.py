@@ -4,10 +4,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from neuv_slam.eval.trajectory import (
     ate,
+    interpolate_poses,
     read_matrices,
     read_tum,
     rpe,
@@ -253,3 +254,51 @@ def test_eval_package_all_names_import():
         assert getattr(eval_pkg, name) is not None, name
     for fn in ("ate", "rpe", "reconstruction_metrics", "cull_mesh", "psnr", "ssim", "lpips"):
         assert fn in eval_pkg.__all__
+
+
+def _screw(t: np.ndarray) -> np.ndarray:
+    """Constant angular velocity (body frame) and constant linear velocity, from a tilted start."""
+    R0 = Rotation.from_rotvec([0.3, -0.2, 1.0])
+    w, v, p0 = np.array([0.4, -1.1, 0.7]), np.array([0.25, -0.1, 0.05]), np.array([1.0, 2.0, 0.5])
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    out[:, :3, :3] = (R0 * Rotation.from_rotvec(t[:, None] * w)).as_matrix()
+    out[:, :3, 3] = p0 + t[:, None] * v
+    return out
+
+
+def test_interpolate_poses_reproduces_constant_velocity_motion_inside_and_beyond():
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.02, 0.05, 30))
+    query = np.concatenate(
+        [rng.uniform(t[0] - 0.03, t[-1] + 0.03, 200), [t[0] - 0.02, t[-1] + 0.02]]
+    )
+    np.testing.assert_allclose(interpolate_poses(_screw(t), t, query), _screw(query), atol=1e-12)
+
+
+def test_interpolate_poses_matches_slerp_loop_on_random_poses():
+    rng = np.random.default_rng(1)
+    t = np.cumsum(rng.uniform(0.01, 0.1, 12))
+    poses = np.stack([_rigid(rng.normal(size=3) * 0.4, rng.normal(size=3)) for _ in t])
+    query = rng.uniform(t[0], t[-1], 50)
+    got = interpolate_poses(poses, t, query)
+    for q, T in zip(query, got, strict=True):
+        k = min(int(np.searchsorted(t, q, side="right")) - 1, len(t) - 2)
+        ref_R = Slerp(t[k : k + 2], Rotation.from_matrix(poses[k : k + 2, :3, :3]))(q).as_matrix()
+        ref_p = [np.interp(q, t[k : k + 2], poses[k : k + 2, :3, 3][:, c]) for c in range(3)]
+        np.testing.assert_allclose(T[:3, :3], ref_R, atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], ref_p, atol=1e-12)
+        np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
+
+
+def test_interpolate_poses_keeps_samples_and_handles_one_pose():
+    t = np.array([0.0, 0.1, 0.3])
+    poses = _screw(t) @ _rigid([0.0, 0.5, 0.0], [0.0, 0.0, 0.1])  # any poses
+    np.testing.assert_array_equal(interpolate_poses(poses, t, t[::-1]), poses[::-1])
+    np.testing.assert_array_equal(interpolate_poses(poses[:1], t[:1], [5.0, -1.0]), poses[[0, 0]])
+    assert interpolate_poses(poses, t, np.zeros(0)).shape == (0, 4, 4)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        interpolate_poses(poses, np.array([0.0, 0.3, 0.3]), t)
+    with pytest.raises(ValueError, match=r"expected t \(N,\)"):
+        interpolate_poses(poses, t[:2], t)
+    with pytest.raises(ValueError, match="non-finite"):
+        interpolate_poses(poses, t, [np.nan])

@@ -2,8 +2,8 @@
 
 A loader subclasses `RGBDDataset` and implements four small methods on the *raw* (full, unsliced,
 full-resolution) sequence: `_open` (parse index files, check they exist), `_raw_len`,
-`_raw_intrinsics` and `_read_images`, plus optionally `_raw_timestamp`, `_raw_pose` and
-`_raw_distortion`. The base class does everything shared, identically for every dataset: slicing
+`_raw_intrinsics` and `_read_images`, plus optionally `_raw_timestamp`, `_raw_depth_timestamp`,
+`_raw_pose` and `_raw_distortion`. The base class does everything shared, identically for every dataset: slicing
 (start/stride/max_frames), intrinsics overrides, undistortion, border crop, downscaling, the depth
 cut-off, and the checks that turn bad files into `DatasetError`s naming the file.
 
@@ -177,6 +177,10 @@ class RGBDDataset(abc.ABC):
         """Seconds; datasets without timestamps use the frame index."""
         return float(raw_i)
 
+    def _raw_depth_timestamp(self, raw_i: int) -> float:
+        """Seconds of the depth image; the colour image's unless the two are taken apart."""
+        return self._raw_timestamp(raw_i)
+
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
         """(4, 4) float64 camera-to-world, OpenCV axes, or None where missing or non-finite."""
         return None
@@ -202,6 +206,11 @@ class RGBDDataset(abc.ABC):
         """(N,) float64 seconds of the sliced sequence."""
         return np.array([self._raw_timestamp(r) for r in self._indices], dtype=np.float64)
 
+    @property
+    def depth_timestamps(self) -> np.ndarray:
+        """(N,) float64 seconds of the depth images (equal to `timestamps` unless taken apart)."""
+        return np.array([self._raw_depth_timestamp(r) for r in self._indices], dtype=np.float64)
+
     def raw_index(self, i: int) -> int:
         """Index in the full sequence of frame i of the sliced sequence."""
         return self._indices[i]
@@ -222,6 +231,7 @@ class RGBDDataset(abc.ABC):
         return Frame(
             index=i,
             timestamp=self._raw_timestamp(raw_i),
+            depth_timestamp=self._raw_depth_timestamp(raw_i),
             rgb=rgb,
             depth=depth,
             c2w_gt=self._raw_pose(raw_i),

@@ -42,11 +42,14 @@ class Frame:
 
     rgb: (H, W, 3) float32 in [0, 1]; depth: (H, W) float32 z-depth metres, 0 = invalid;
     c2w_gt: (4, 4) float64 camera-to-world (OpenCV axes) or None where ground truth is missing or non-finite;
-    timestamp: seconds where the dataset has them, else the frame index as float.
+    timestamp: seconds where the dataset has them, else the frame index as float (the colour image's
+    time); depth_timestamp: the depth image's time, equal to timestamp where the two are taken
+    together (TUM pairs unsynchronised images up to data.max_time_diff apart).
     """
 
     index: int
     timestamp: float
+    depth_timestamp: float
     rgb: np.ndarray
     depth: np.ndarray
     c2w_gt: np.ndarray | None

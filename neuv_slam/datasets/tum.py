@@ -169,13 +169,11 @@ class TUMDataset(RGBDDataset):
         rgb_path, depth_path = self._rgb[raw_i], self._depth[raw_i]
         return RawImages.read(rgb_path, depth_path, self.depth_scale)
 
-    @property
-    def depth_timestamps(self) -> np.ndarray:
-        """(N,) float64 seconds of the depth image paired with each frame (timestamps are RGB's)."""
-        return self._depth_stamps[np.asarray(self._indices, dtype=np.int64)]
-
     def _raw_timestamp(self, raw_i: int) -> float:
         return float(self._stamps[raw_i])
+
+    def _raw_depth_timestamp(self, raw_i: int) -> float:
+        return float(self._depth_stamps[raw_i])
 
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
         return None if self._gt is None else self._gt[raw_i]

@@ -32,6 +32,7 @@ from neuv_slam.eval.timing import (
 )
 from neuv_slam.eval.trajectory import (
     ate,
+    interpolate_poses,
     read_matrices,
     read_tum,
     rpe,
@@ -50,6 +51,7 @@ __all__ = [
     "ate",
     "cull_mesh",
     "icp_align",
+    "interpolate_poses",
     "load_lpips_weights",
     "lpips",
     "lpips_available",

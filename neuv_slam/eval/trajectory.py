@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "ate",
+    "interpolate_poses",
     "read_matrices",
     "read_tum",
     "rpe",
@@ -92,6 +93,43 @@ def umeyama_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     T[:3, :3] = U @ S @ Vt
     T[:3, 3] = mu_d - T[:3, :3] @ mu_s
     return T
+
+
+def interpolate_poses(c2w: np.ndarray, t: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """Poses at other times: piecewise constant-velocity motion between consecutive poses.
+
+    c2w: (N, 4, 4) camera-to-world, metres, at the strictly increasing times t: (N,) seconds;
+    t_query: (M,) seconds. Returns (M, 4, 4): on the segment [t_k, t_k+1] the position moves linearly
+    and the rotation turns at a constant rate about one axis (R_k exp(a log(R_k^T R_k+1)), a the
+    fraction of the segment); before t_0 and after t_N-1 the first and last segment's motion is
+    extrapolated. A query equal to a sample time gets that pose unchanged; with one pose every query
+    gets it.
+    """
+    c2w = _check_poses("interpolate_poses: c2w", c2w)
+    t = np.asarray(t, dtype=np.float64)
+    t_query = np.asarray(t_query, dtype=np.float64)
+    if t.shape != (len(c2w),) or t_query.ndim != 1:
+        raise ValueError(
+            f"interpolate_poses: expected t (N,) for {len(c2w)} poses and t_query (M,), "
+            f"got {t.shape} and {t_query.shape}"
+        )
+    if not (np.isfinite(t).all() and np.isfinite(t_query).all()):
+        raise ValueError("interpolate_poses: non-finite times")
+    if np.any(np.diff(t) <= 0):
+        raise ValueError("interpolate_poses: t must be strictly increasing")
+    if len(c2w) < 2:
+        return np.repeat(c2w, len(t_query), axis=0)
+    k = np.clip(np.searchsorted(t, t_query, side="right") - 1, 0, len(t) - 2)
+    a = (t_query - t[k]) / (t[k + 1] - t[k])
+    R0, R1 = c2w[k, :3, :3], c2w[k + 1, :3, :3]
+    turn = Rotation.from_matrix(np.einsum("nji,njk->nik", R0, R1)).as_rotvec()
+    out = np.tile(np.eye(4), (len(t_query), 1, 1))
+    out[:, :3, :3] = R0 @ Rotation.from_rotvec(turn * a[:, None]).as_matrix()
+    out[:, :3, 3] = c2w[k, :3, 3] + a[:, None] * (c2w[k + 1, :3, 3] - c2w[k, :3, 3])
+    j = np.clip(np.searchsorted(t, t_query), 0, len(t) - 1)
+    exact = t[j] == t_query
+    out[exact] = c2w[j[exact]]
+    return out
 
 
 def ate(est: np.ndarray, gt: np.ndarray, align: Literal["rigid", "none"] = "rigid") -> dict:

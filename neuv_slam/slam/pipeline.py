@@ -213,8 +213,9 @@ def write_run_outputs(
     same-training-volume rendering block (sequential mode); the two-process mode does not measure
     it, which metrics.json then says (psnr null) when `eval.same_volume_every` asks for it.
     """
-    write_trajectories(out_dir, system.traj)
-    plot_trajectory(out_dir / "plots" / "trajectory.png", system.traj)
+    retime = cfg.output.retime_trajectory
+    write_trajectories(out_dir, system.traj, retime)
+    plot_trajectory(out_dir / "plots" / "trajectory.png", system.traj, retime)
     if cfg.output.save_checkpoint or not complete:
         torch.save(system.state_dict(), out_dir / CHECKPOINT)
     mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
@@ -238,7 +239,7 @@ def write_run_outputs(
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
         "complete": False,
     }
-    ate = trajectory_metrics(system.traj)
+    ate = trajectory_metrics(system.traj, retime)
     if ate is not None:
         metrics["ate"] = ate
     if same_volume is not None:
@@ -294,7 +295,7 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
                 )
             post = {"fps": f"{(i + 1 - start) / (time.perf_counter() - t0 - paused):.2f}"}
             if i % 10 == 9:
-                a = trajectory_metrics(system.traj)
+                a = trajectory_metrics(system.traj, cfg.output.retime_trajectory)
                 if a is not None:
                     post["ate_cm"] = f"{a['rmse_cm']:.2f}"
             bar.set_postfix(post)

@@ -24,6 +24,7 @@ class FrameData:
 
     index: int
     timestamp: float
+    depth_timestamp: float
     rgb: torch.Tensor
     depth: torch.Tensor
     edge: torch.Tensor
@@ -62,6 +63,7 @@ def frame_to_device(
     return FrameData(
         index=frame.index,
         timestamp=frame.timestamp,
+        depth_timestamp=frame.depth_timestamp,
         rgb=torch.as_tensor(frame.rgb, dtype=torch.float32, device=device),
         depth=torch.as_tensor(frame.depth, dtype=torch.float32, device=device),
         edge=torch.as_tensor(edge_mask(frame.rgb, canny_low, canny_high), device=device),

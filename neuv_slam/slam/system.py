@@ -23,16 +23,23 @@ __all__ = ["SlamSystem", "Trajectory", "initial_pose"]
 
 @dataclass
 class Trajectory:
-    """Estimated poses of the processed frames, in processing order."""
+    """Poses of the processed frames as tracked, in processing order.
+
+    A tracked pose is the camera's at its depth image's time (tracking is decided by depth);
+    `outputs.estimate_arrays` gives them at the colour timestamps the trajectory files carry.
+    depth_timestamps holds NaN for frames of checkpoints written before it was recorded.
+    """
 
     indices: list[int] = field(default_factory=list)
     timestamps: list[float] = field(default_factory=list)
     c2w: list[np.ndarray] = field(default_factory=list)  # (4, 4) float64 each
     gt: list[np.ndarray | None] = field(default_factory=list)
+    depth_timestamps: list[float] = field(default_factory=list)
 
     def append(self, frame: Frame | FrameData, c2w: torch.Tensor, gt: np.ndarray | None) -> None:
         self.indices.append(frame.index)
         self.timestamps.append(frame.timestamp)
+        self.depth_timestamps.append(frame.depth_timestamp)
         self.c2w.append(c2w.detach().cpu().double().numpy())
         self.gt.append(gt)
 
@@ -44,7 +51,19 @@ class Trajectory:
         return est, gt
 
     def state_dict(self) -> dict:
-        return dict(indices=self.indices, timestamps=self.timestamps, c2w=self.c2w, gt=self.gt)
+        return dict(
+            indices=self.indices,
+            timestamps=self.timestamps,
+            c2w=self.c2w,
+            gt=self.gt,
+            depth_timestamps=self.depth_timestamps,
+        )
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> Trajectory:
+        state = dict(state)
+        state.setdefault("depth_timestamps", [float("nan")] * len(state["timestamps"]))
+        return cls(**state)
 
 
 def initial_pose(frame: Frame) -> torch.Tensor:
@@ -125,7 +144,7 @@ class SlamSystem:
         self.mapper.nmap = self.nmap
         self.mapper.load_state_dict(state["mapper"])
         self.tracker.gen.set_state(state["tracker_gen"])
-        self.traj = Trajectory(**state["traj"])
+        self.traj = Trajectory.from_state_dict(state["traj"])
         self.tracking_ms = list(state["tracking_ms"])
         self._last, self._prev = state["last"], state["prev"]
         self.frames_done = state["frames_done"]
