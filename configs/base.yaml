@@ -64,6 +64,7 @@ mapping:
   lr_decoder: 0.01
   lr_pose: 0.001
   first_iters: 100
+  final_iters: 300      # global refinement over all keyframes after the last frame (not in the paper)
   every: 1
   window: 4
   keyframe_policy: overlap

@@ -175,6 +175,9 @@ class MappingConfig:
     lr_decoder: float = 0.01  # Adam learning rate of the colour decoder
     lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
     first_iters: int = 100  # iterations on the first frame
+    # Global refinement after the last frame: iterations over all keyframes, their poses (but the
+    # first) refined with the map (Mapper.refine_keyframes; not in the paper, 0 = off).
+    final_iters: int = 300
     every: int = 1  # map every n-th tracked frame
     window: int = 4  # keyframes optimised with the current frame
     keyframe_policy: Literal["interval", "overlap"] = "overlap"  # how keyframes are chosen
@@ -291,7 +294,9 @@ def _validate(cfg: Config) -> None:
         for name in names:
             value = getattr(getattr(cfg, section), name)
             check(value >= 1, f"{section}.{name}", ">= 1", value)
-    check(cfg.mapping.iters >= 0, "mapping.iters", ">= 0", cfg.mapping.iters)
+    for name in ("iters", "final_iters"):
+        value = getattr(cfg.mapping, name)
+        check(value >= 0, f"mapping.{name}", ">= 0", value)
     check(cfg.mapping.window >= 0, "mapping.window", ">= 0", cfg.mapping.window)
     t = cfg.tracking
     for name in ("lr", "lr_rot"):

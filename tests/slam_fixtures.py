@@ -44,6 +44,7 @@ SMALL = [
     "mapping.rays=512",
     "mapping.iters=8",
     "mapping.first_iters=60",
+    "mapping.final_iters=20",
     "output.render_frames=2",
 ]
 FAIL_VARS = ("NEUV_SLAM_FAIL_MAPPER_AT", "NEUV_SLAM_FAIL_TRACKER_AT", "NEUV_SLAM_FAIL_KIND")

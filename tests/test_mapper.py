@@ -63,3 +63,51 @@ def test_checkpoint_from_before_the_vertex_optimizer_key_loads(tmp_path_factory)
     got = system.mapper.optimizers[0].state_dict()["state"]
     assert got.keys() == want.keys()
     torch.testing.assert_close(got[0]["exp_avg"], want[0]["exp_avg"])
+
+
+def _keyframe_errors(system: SlamSystem, dataset) -> list[float]:
+    """Position error (metres) of every keyframe pose against GT."""
+    return [
+        float((kf.c2w[:3, 3].double() - torch.as_tensor(dataset.gt_pose(kf.index))[:3, 3]).norm())
+        for kf in system.mapper.keyframes
+    ]
+
+
+def _mapped_at_gt(cache, *extra: str) -> tuple[SlamSystem, object]:
+    cfg = sf.slam_config(cache, "mapping.keyframe_interval=3", *extra)
+    dataset = make_dataset(cfg.data)
+    system = SlamSystem(cfg, "cpu")
+    for i in range(10):
+        frame = dataset[i]
+        system.mapper.step(system.to_device(frame), torch.as_tensor(frame.c2w_gt).float())
+    return system, dataset
+
+
+def test_global_refinement_pulls_a_displaced_keyframe_back(tmp_path_factory):
+    # Map 10 frames at GT, then move one keyframe's pose 3 cm off: the refinement over all keyframes
+    # fits the map to the others and the displaced pose to the map, and leaves the first one alone.
+    system, dataset = _mapped_at_gt(sf.scene_cache(tmp_path_factory))
+    kfs = system.mapper.keyframes
+    assert len(kfs) >= 3
+    first = kfs[0].c2w.clone()
+    kfs[2].c2w = kfs[2].c2w.clone()
+    kfs[2].c2w[:3, 3] += torch.tensor([0.03, 0.0, 0.0])
+    before = _keyframe_errors(system, dataset)
+    system.mapper.refine_keyframes(150)
+    after = _keyframe_errors(system, dataset)
+    assert torch.equal(kfs[0].c2w, first)
+    assert before[2] > 0.029 and after[2] < 0.5 * before[2]
+    assert max(after[1:]) < 0.02  # the others stay near GT
+
+
+def test_global_refinement_off_or_without_pose_refinement_keeps_poses(tmp_path_factory):
+    cache = sf.scene_cache(tmp_path_factory)
+    system, _ = _mapped_at_gt(cache, "mapping.refine_poses=false")
+    poses = [kf.c2w.clone() for kf in system.mapper.keyframes]
+    sdf = system.nmap.field.sdf_raw.detach().clone()
+    system.mapper.refine_keyframes(0)
+    assert torch.equal(system.nmap.field.sdf_raw, sdf)
+    system.mapper.refine_keyframes(5)
+    assert not torch.equal(system.nmap.field.sdf_raw, sdf)  # the map was optimised
+    for kf, pose in zip(system.mapper.keyframes, poses, strict=True):
+        assert torch.equal(kf.c2w, pose)

@@ -146,17 +146,7 @@ class Mapper:
                 pose = retract_pose(kf.c2w, xis[i]) if (refine and i in xis) else kf.c2w
                 pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(c2w.device)
                 batches.append(kf.rays(pick, pose))
-            loss, _, _ = self.nmap.ray_loss(concat_rays(batches), self.loss_cfg, jitter=self.gen)
-            for opt in self.optimizers:
-                opt.zero_grad(set_to_none=True)
-            if pose_opt is not None:
-                pose_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            for opt in self.optimizers:
-                opt.step()
-            if pose_opt is not None:
-                pose_opt.step()
-            self.iter_ms.append((time.perf_counter() - t0) * 1000)
+            self._iterate(batches, pose_opt, t0)
 
         with torch.no_grad():
             for i, xi in xis.items():
@@ -168,6 +158,50 @@ class Mapper:
             self.keyframes.append(self._new_keyframe(frame, c2w))
             self.frames_since_kf = 0
         return c2w
+
+    def _iterate(
+        self, batches: list[RayBatch], pose_opt: torch.optim.Optimizer | None, t0: float
+    ) -> None:
+        """One optimiser step of the field (and the poses) on the rays; t0: its perf_counter start."""
+        loss, _, _ = self.nmap.ray_loss(concat_rays(batches), self.loss_cfg, jitter=self.gen)
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        if pose_opt is not None:
+            pose_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        for opt in self.optimizers:
+            opt.step()
+        if pose_opt is not None:
+            pose_opt.step()
+        self.iter_ms.append((time.perf_counter() - t0) * 1000)
+
+    def refine_keyframes(self, iters: int) -> None:
+        """Global refinement after the last frame: `iters` steps of the field and of every keyframe
+        pose but the first, each on `mapping.rays` rays spread evenly over all keyframes.
+
+        During the run a keyframe is optimised only when it falls in a window; this pass fits the
+        whole map to all of them at once, before the mesh is extracted. The trajectory keeps the
+        poses the frames were given online.
+        """
+        if iters <= 0 or not self.keyframes:
+            return
+        device = self.nmap.device
+        refine = self.cfg.refine_poses
+        xis = [torch.zeros(6, device=device, requires_grad=refine) for _ in self.keyframes[1:]]
+        pose_opt = torch.optim.Adam(xis, lr=self.cfg.lr_pose) if refine and xis else None
+        per = max(1, self.cfg.rays // len(self.keyframes))
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            batches = []
+            for i, kf in enumerate(self.keyframes):
+                pose = retract_pose(kf.c2w, xis[i - 1]) if refine and i > 0 else kf.c2w
+                pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(device)
+                batches.append(kf.rays(pick, pose))
+            self._iterate(batches, pose_opt, t0)
+        if refine:
+            with torch.no_grad():
+                for kf, xi in zip(self.keyframes[1:], xis, strict=True):
+                    kf.c2w = retract_pose(kf.c2w, xi)
 
     def _is_keyframe(self, coverage: float) -> bool:
         if self.frames_since_kf >= self.cfg.keyframe_interval:

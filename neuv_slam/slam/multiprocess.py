@@ -297,7 +297,6 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     finally:
         sup.close()
         _join(procs)
-    wall_s = result["wall_before"] + time.perf_counter() - t0
     state = torch.load(io.BytesIO(result["state"]), weights_only=False, map_location=mapper_dev)
     system = SlamSystem(cfg, mapper_dev)
     system.load_state_dict(state)
@@ -306,6 +305,9 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
         raise ProcessFailed(
             f"the mapper handed over {system.frames_done} of {len(dataset)} frames without a stop"
         )
+    if not interrupted:
+        system.finish()
+    wall_s = result["wall_before"] + time.perf_counter() - t0
     lags = [t["lag"] for t in sup.tracked]
     merge_metrics(
         out_dir,

@@ -304,8 +304,10 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
                 interrupted = True
                 break
     bar.close()
-    wall_s = wall_before + time.perf_counter() - t0 - paused
     complete = not interrupted
+    if complete:
+        system.finish()
+    wall_s = wall_before + time.perf_counter() - t0 - paused
     metrics = write_run_outputs(
         system,
         dataset,

@@ -6,6 +6,7 @@ the two-process pipeline splits it between a tracker and a mapper process.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,6 +20,8 @@ from neuv_slam.slam.rays import FrameData, frame_to_device
 from neuv_slam.slam.tracker import Tracker, predict_pose
 
 __all__ = ["SlamSystem", "Trajectory", "initial_pose"]
+
+log = logging.getLogger("neuv_slam")
 
 
 @dataclass
@@ -115,6 +118,15 @@ class SlamSystem:
         self._prev, self._last = self._last, c2w.detach()
         self.traj.append(frame, c2w, frame.c2w_gt)
         self.frames_done += 1
+
+    def finish(self) -> None:
+        """After the last frame: the global refinement over all keyframes (mapping.final_iters)."""
+        n = self.cfg.mapping.final_iters
+        if n > 0:
+            log.info(
+                "final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes)
+            )
+        self.mapper.refine_keyframes(n)
 
     @property
     def last_pose(self) -> torch.Tensor | None:
