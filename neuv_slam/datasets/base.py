@@ -3,9 +3,10 @@
 A loader subclasses `RGBDDataset` and implements four small methods on the *raw* (full, unsliced,
 full-resolution) sequence: `_open` (parse index files, check they exist), `_raw_len`,
 `_raw_intrinsics` and `_read_images`, plus optionally `_raw_timestamp`, `_raw_depth_timestamp`,
-`_raw_pose` and `_raw_distortion`. The base class does everything shared, identically for every dataset: slicing
-(start/stride/max_frames), intrinsics overrides, undistortion, border crop, downscaling, the depth
-cut-off, and the checks that turn bad files into `DatasetError`s naming the file.
+`_raw_pose` and `_raw_distortion`. The base class does everything shared, identically for every
+dataset: slicing (start/stride/max_frames), intrinsics overrides, undistortion, border crop,
+downscaling, the depth cut-off, and the checks that turn bad files into `DatasetError`s naming the
+file.
 
 Order of the image operations (intrinsics follow each step): undistort (raw K kept as the new K) ->
 crop `crop_edge` px per border (cx, cy shift) -> downscale by k (Intrinsics.downscaled) -> max_depth.

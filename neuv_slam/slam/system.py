@@ -29,7 +29,8 @@ class Trajectory:
     """Poses of the processed frames as tracked, in processing order.
 
     A tracked pose is the camera's at its depth image's time (tracking is decided by depth);
-    `outputs.estimate_arrays` gives them at the colour timestamps the trajectory files carry.
+    `outputs.estimate_arrays` gives what the trajectory files hold (with output.retime_trajectory,
+    the poses moved to the colour timestamps).
     depth_timestamps holds NaN for frames of checkpoints written before it was recorded.
     """
 
