@@ -176,7 +176,8 @@ class MappingConfig:
     lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
     first_iters: int = 100  # iterations on the first frame
     # Global refinement after the last frame: iterations over all keyframes, their poses (but the
-    # first) refined with the map (Mapper.refine_keyframes; not in the paper, 0 = off).
+    # first) refined with the map (Mapper.refine_keyframes; not in the paper, 0 = off). It over-fits
+    # the keyframes' kept pixels on small images: lower it there (docs/results.md).
     final_iters: int = 300
     every: int = 1  # map every n-th tracked frame
     window: int = 4  # keyframes optimised with the current frame
