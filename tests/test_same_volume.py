@@ -30,7 +30,16 @@ def cache(tmp_path_factory):
 
 
 def _run(out, cache, *extra: str, resume: bool = False) -> dict:
-    cfg = sf.slam_config(cache, f"output.dir={out}", f"eval.same_volume_every={EVERY}", *extra)
+    # Without the final refinement: the checkpoint then holds the map the last render saw, and a
+    # finished 6-frame run extended to 11 frames matches an 11-frame run (the refinement runs once,
+    # at the end of a run, so an extended run would have had it in its middle).
+    cfg = sf.slam_config(
+        cache,
+        f"output.dir={out}",
+        f"eval.same_volume_every={EVERY}",
+        "mapping.final_iters=0",
+        *extra,
+    )
     out.mkdir(parents=True, exist_ok=True)
     return run_slam(cfg, make_dataset(cfg.data), out, resume=resume)
 
