@@ -39,6 +39,11 @@ class Keyframe:
         o, d, z = pixel_rays(u, v, k.fx, k.fy, k.cx, k.cy, c2w)
         return RayBatch(o, d, self.depth[pick] / z, z, self.rgb[pick])
 
+    def random_rays(self, n: int, c2w: torch.Tensor, gen: torch.Generator) -> RayBatch:
+        """Rays through n of the kept pixels drawn with replacement (gen: a CPU generator)."""
+        pick = torch.randint(self.u.numel(), (n,), generator=gen).to(c2w.device)
+        return self.rays(pick, c2w)
+
     def to_state(self) -> dict:
         return {
             "index": self.index,
@@ -144,8 +149,7 @@ class Mapper:
             for i in window:
                 kf = self.keyframes[i]
                 pose = retract_pose(kf.c2w, xis[i]) if (refine and i in xis) else kf.c2w
-                pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(c2w.device)
-                batches.append(kf.rays(pick, pose))
+                batches.append(kf.random_rays(per, pose, self.gen))
             self._iterate(batches, pose_opt, t0)
 
         with torch.no_grad():
@@ -186,22 +190,20 @@ class Mapper:
         if iters <= 0 or not self.keyframes:
             return
         device = self.nmap.device
-        refine = self.cfg.refine_poses
-        xis = [torch.zeros(6, device=device, requires_grad=refine) for _ in self.keyframes[1:]]
-        pose_opt = torch.optim.Adam(xis, lr=self.cfg.lr_pose) if refine and xis else None
+        n_posed = len(self.keyframes) - 1 if self.cfg.refine_poses else 0
+        xis = [torch.zeros(6, device=device, requires_grad=True) for _ in range(n_posed)]
+        pose_opt = torch.optim.Adam(xis, lr=self.cfg.lr_pose) if xis else None
         per = max(1, self.cfg.rays // len(self.keyframes))
         for _ in range(iters):
             t0 = time.perf_counter()
             batches = []
             for i, kf in enumerate(self.keyframes):
-                pose = retract_pose(kf.c2w, xis[i - 1]) if refine and i > 0 else kf.c2w
-                pick = torch.randint(kf.u.numel(), (per,), generator=self.gen).to(device)
-                batches.append(kf.rays(pick, pose))
+                pose = retract_pose(kf.c2w, xis[i - 1]) if xis and i > 0 else kf.c2w
+                batches.append(kf.random_rays(per, pose, self.gen))
             self._iterate(batches, pose_opt, t0)
-        if refine:
-            with torch.no_grad():
-                for kf, xi in zip(self.keyframes[1:], xis, strict=True):
-                    kf.c2w = retract_pose(kf.c2w, xi)
+        with torch.no_grad():
+            for kf, xi in zip(self.keyframes[1:], xis, strict=False):
+                kf.c2w = retract_pose(kf.c2w, xi)
 
     def _is_keyframe(self, coverage: float) -> bool:
         if self.frames_since_kf >= self.cfg.keyframe_interval:
