@@ -243,8 +243,15 @@ def test_shipped_dataset_settings():
     assert (replica.depth_scale, replica.root) == (6553.5, "data/Replica/office3")
     scannet = load_config(CONFIGS / "scannet" / "scene0059.yaml")
     assert (scannet.data.crop_edge, scannet.render.truncation) == (10, 0.02)
-    tum = load_config(CONFIGS / "tum" / "fr1_desk.yaml").data
-    assert (tum.depth_scale, tum.max_time_diff) == (5000.0, 0.02)
+    tum = load_config(CONFIGS / "tum" / "fr1_desk.yaml")
+    assert (tum.data.depth_scale, tum.data.max_time_diff) == (5000.0, 0.02)
+    # The paper has no TUM setting; ours is the finer lattice of the fine preset. Replica and ScanNet
+    # keep the paper's 0.2 m so that their tables reproduce its protocol.
+    fine = load_config(CONFIGS / "replica" / "room0.yaml", preset="fine")
+    assert (tum.map.voxel_size, tum.output.mesh_spacing) == (0.1, 0.025)
+    assert (fine.map.voxel_size, fine.output.mesh_spacing) == (0.1, 0.025)
+    assert load_config(CONFIGS / "replica" / "room0.yaml").map.voxel_size == 0.2
+    assert scannet.map.voxel_size == 0.2
     assert load_config(CONFIGS / "demo.yaml").data.dataset == "synthetic"
     paper = load_config(CONFIGS / "base.yaml")
     assert (paper.map.voxel_size, paper.map.canny_low, paper.map.canny_high) == (0.2, 30, 60)

@@ -86,7 +86,7 @@ def test_tum_run_writes_tracked_poses_and_retimes_them_on_request(tum_dir, tmp_p
         f"data.root={tum_dir}",
         "data.max_frames=4",
         "data.downscale=8",
-        "output.mesh_spacing=0.1",
+        "output.mesh_spacing=0.05",
         *sf.SMALL,
         "tracking.border=2",
         "mapping.first_iters=10",
