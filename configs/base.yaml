@@ -63,8 +63,9 @@ mapping:
   lr_feature: 0.04
   lr_decoder: 0.01
   lr_pose: 0.001
+  color_loss: mse        # l1: Vox-Fusion's colour term (tracking keeps l1); see config.py
   first_iters: 100
-  final_iters: 300      # global refinement over all keyframes after the last frame (not in the paper)
+  final_iters: 1500     # global refinement over all keyframes after the last frame (not in the paper)
   every: 1
   window: 4
   keyframe_policy: overlap

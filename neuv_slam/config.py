@@ -139,7 +139,7 @@ class RenderConfig:
 
 @dataclass
 class LossConfig:
-    rgb: float = 0.5  # weight of the colour L1 loss
+    rgb: float = 0.5  # weight of the colour term (L1 in tracking, mapping.color_loss in mapping)
     depth: float = 1.0  # weight of the depth L1 loss
     sdf: float = 5000.0  # weight of the SDF loss inside the truncation band
     free_space: float = 10.0  # weight of the free-space loss in front of the band
@@ -174,11 +174,18 @@ class MappingConfig:
     lr_feature: float = 0.04  # learning rate of the voxel colour features
     lr_decoder: float = 0.01  # Adam learning rate of the colour decoder
     lr_pose: float = 0.001  # Adam learning rate of keyframe pose updates
+    # Colour term of the mapping loss: mse, mean squared error (what PSNR measures), or l1, as
+    # Vox-Fusion (tracking always uses l1, robust to what the map cannot explain). Measured with mse
+    # against l1: Replica room0 excerpt 26.84 against 25.93 dB (ATE 0.09 against 0.08 cm; both with
+    # 300 fixed-rate refinement steps), the fitting test's held-out frames 20.3 against 18.7 dB;
+    # docs/results.md, "Colour term of mapping".
+    color_loss: Literal["mse", "l1"] = "mse"
     first_iters: int = 100  # iterations on the first frame
     # Global refinement after the last frame: iterations over all keyframes, their poses (but the
-    # first) refined with the map (Mapper.refine_keyframes; not in the paper, 0 = off). It over-fits
-    # the keyframes' kept pixels on small images: lower it there (docs/results.md).
-    final_iters: int = 300
+    # first) refined with the map, rates decaying (Mapper.refine_keyframes; not in the paper, 0 =
+    # off). It over-fits the keyframes' kept pixels on small images: lower it there
+    # (docs/results.md). Its cost is fixed: about 3 min on this 2-core CPU at 1200x680.
+    final_iters: int = 1500
     every: int = 1  # map every n-th tracked frame
     window: int = 4  # keyframes optimised with the current frame
     keyframe_policy: Literal["interval", "overlap"] = "overlap"  # how keyframes are chosen

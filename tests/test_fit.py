@@ -1,13 +1,16 @@
 """Fitting the map from scratch with GT poses on the built-in scene, judged on frames not fitted.
 
 Issue 3 asks for mean depth error < 1.5 cm and PSNR > 24 dB on held-out frames. This version of the
-system reaches 3.35 cm and 18.7 dB at this size (3.77 cm and 18.1 dB with the dense vertex optimiser
-used before). The depth error is dominated by the silhouettes of thin objects (table legs, a board)
-that a 0.1 m lattice cannot carve: 3.4 % of the pixels are off by more than 5 cm, the rest by 0.6 cm
-on average, and a held-out frame fitted alone for 1500 iterations still has a mean error of 2.45 cm
-(median 0.16 cm). The colour is limited by training volume: three times the iterations give 20.5 dB,
-and that frame fitted alone reaches 26.6 dB. The thresholds guard the level reached, so a regression
-fails; closing the gap to the issue's bar is open work (docs/results.md, "Fitting test").
+system reaches 3.34 cm and 20.3 dB at this size (18.7 dB with an L1 colour term in mapping, the
+default until 2026-12-15). The depth error is dominated by the silhouettes of thin objects (table
+legs, a board) that a 0.1 m lattice cannot carve: 3.4 % of the pixels are off by more than 5 cm, the
+rest by 0.6 cm on average, and a held-out frame fitted alone for 1500 iterations still has a mean
+error of 2.45 cm (median 0.16 cm). The colour is limited by optimiser steps, not by the
+representation: the same map's colour field fitted directly to the surface points of the fitted
+frames scores 25.8 dB on the held-out ones after 1000 steps, and 600 steps through the renderer
+over all eight frames at once give 23.8 dB (72 s on this CPU beside another job). The thresholds
+guard the level reached, so a regression fails; docs/results.md, "Fitting test" and "Colour term of
+mapping", has the figures.
 """
 
 from __future__ import annotations
@@ -63,4 +66,4 @@ def test_fit_on_held_out_frames(fitted):
     print(f"held-out depth error mean {np.mean(depth_err) * 100:.2f} cm, PSNR {np.mean(psnrs):.2f}")
     assert np.mean(median_err) < 0.01  # away from silhouettes the surface is within a centimetre
     assert np.mean(depth_err) < 0.04
-    assert np.mean(psnrs) > 17.5
+    assert np.mean(psnrs) > 19.5

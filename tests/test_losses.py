@@ -8,6 +8,7 @@ import torch
 from neuv_slam.render.losses import (
     LossWeights,
     color_l1,
+    color_mse,
     depth_l1,
     depth_noise_weights,
     free_space_loss,
@@ -67,6 +68,8 @@ def test_invalid_depth_and_masked_rays_contribute_nothing():
     c = torch.tensor([[0.5, 0.5, 0.5], [float("nan")] * 3], dtype=F64)
     c_gt = torch.tensor([[0.2, 0.5, 0.8], [0.0, 0.0, 0.0]], dtype=F64)
     assert math.isclose(float(color_l1(c, c_gt, torch.tensor([True, False]))), 0.2, rel_tol=1e-12)
+    # (0.3^2 + 0 + 0.3^2) / 3 over the one kept ray
+    assert math.isclose(float(color_mse(c, c_gt, torch.tensor([True, False]))), 0.06, rel_tol=1e-12)
 
 
 def test_empty_terms_are_zero_with_a_graph():
@@ -159,3 +162,23 @@ def test_bad_input_raises():
         sdf_loss(sdf, t, valid, depth_gt, ST, torch.tensor([1, 0]))
     with pytest.raises(ValueError, match=r"\(R, 3\)"):
         color_l1(torch.zeros(2, 2), torch.zeros(2, 2))
+    with pytest.raises(ValueError, match=r"color_mse: .*\(R, 3\)"):
+        color_mse(torch.zeros(2, 3), torch.zeros(2, 2))
+
+
+def test_total_loss_colour_norm():
+    sdf, t, valid, depth_gt = _samples()
+    color = torch.tensor([[0.5, 0.5, 0.5], [0.1, 0.2, 0.3]], dtype=F64, requires_grad=True)
+    ok = torch.tensor([True, False])
+    render = RenderOut(depth_gt, color, torch.zeros(2, 4, dtype=F64), torch.ones(2, dtype=F64), ok)
+    color_gt = torch.tensor([[0.2, 0.5, 0.8], [1.0, 1.0, 1.0]], dtype=F64)
+    loss, parts = total_loss(
+        render, sdf, t, valid, color_gt, depth_gt, ST, LossWeights(rgb=2.0, color_norm="mse")
+    )
+    assert math.isclose(float(parts["rgb"]), 0.06, rel_tol=1e-12)
+    loss.backward()
+    # d/dc of 2 x mean over the 3 shown channels of (c - c_gt)^2 = 2 x 2 (c - c_gt) / 3
+    expect = torch.tensor([[0.4, 0.0, -0.4], [0.0, 0.0, 0.0]], dtype=F64)
+    torch.testing.assert_close(color.grad, expect)
+    with pytest.raises(ValueError, match="color_norm"):
+        total_loss(render, sdf, t, valid, color_gt, depth_gt, ST, LossWeights(color_norm="l3"))

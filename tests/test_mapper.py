@@ -9,6 +9,7 @@ import slam_fixtures as sf
 import torch
 
 from neuv_slam.datasets import make_dataset
+from neuv_slam.slam.mapper import refinement_lr_scale
 from neuv_slam.slam.system import SlamSystem
 
 
@@ -111,3 +112,49 @@ def test_global_refinement_off_or_without_pose_refinement_keeps_poses(tmp_path_f
     assert not torch.equal(system.nmap.field.sdf_raw, sdf)  # the map was optimised
     for kf, pose in zip(system.mapper.keyframes, poses, strict=True):
         assert torch.equal(kf.c2w, pose)
+
+
+def test_refinement_rates_decay_and_are_restored(tmp_path_factory, monkeypatch):
+    assert refinement_lr_scale(0, 100) == 1.0
+    assert refinement_lr_scale(50, 100) == pytest.approx(0.5)
+    assert refinement_lr_scale(25, 100) == pytest.approx(0.5 + 0.5 * 2**-0.5)
+    assert refinement_lr_scale(99, 100) == 0.01  # the floor
+    system, _ = _mapped_at_gt(sf.scene_cache(tmp_path_factory))
+    mapper = system.mapper
+    base = [[g["lr"] for g in opt.param_groups] for opt in mapper.optimizers]
+    seen = []
+    iterate = mapper._iterate
+
+    def spy(batches, pose_opt, t0):
+        seen.append(
+            ([g["lr"] for g in mapper.optimizers[1].param_groups], pose_opt.param_groups[0]["lr"])
+        )
+        return iterate(batches, pose_opt, t0)
+
+    monkeypatch.setattr(mapper, "_iterate", spy)
+    mapper.refine_keyframes(4)
+    scales = [refinement_lr_scale(i, 4) for i in range(4)]
+    assert [lrs for lrs, _ in seen] == [[base[1][0] * k] for k in scales]  # the decoder's rate
+    assert [lr for _, lr in seen] == pytest.approx([mapper.cfg.lr_pose * k for k in scales])
+    assert [[g["lr"] for g in opt.param_groups] for opt in mapper.optimizers] == base
+
+
+@pytest.mark.parametrize("norm", ["mse", "l1"])
+def test_mapping_uses_its_colour_loss_and_tracking_l1(tmp_path_factory, monkeypatch, norm):
+    cache = sf.scene_cache(tmp_path_factory)
+    cfg = sf.slam_config(cache, "mapping.first_iters=1", f"mapping.color_loss={norm}")
+    system = SlamSystem(cfg, "cpu")
+    seen = []
+    ray_loss = system.nmap.ray_loss
+
+    def spy(*args, color_norm="l1", **kwargs):
+        seen.append(color_norm)
+        return ray_loss(*args, color_norm=color_norm, **kwargs)
+
+    monkeypatch.setattr(system.nmap, "ray_loss", spy)
+    ds = make_dataset(cfg.data)
+    system.process(ds[0])
+    assert seen == [norm]  # the one mapping iteration of the first frame
+    seen.clear()
+    system.tracker.track(system.nmap, system.to_device(ds[1]), system.last_pose)
+    assert seen and set(seen) == {"l1"}

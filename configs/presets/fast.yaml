@@ -8,7 +8,7 @@ mapping:
   rays: 1024
   every: 2
   first_iters: 100
-  final_iters: 0     # no global refinement at the end (base: 300); the trajectory does not change
+  final_iters: 0     # no global refinement at the end (base: 1500); the trajectory does not change
 map:
   point_stride: 8
 render:

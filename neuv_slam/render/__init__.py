@@ -3,6 +3,7 @@
 from neuv_slam.render.losses import (
     LossWeights,
     color_l1,
+    color_mse,
     depth_l1,
     free_space_loss,
     sdf_loss,
@@ -25,6 +26,7 @@ __all__ = [
     "RaySamples",
     "RenderOut",
     "color_l1",
+    "color_mse",
     "depth_l1",
     "field_at_samples",
     "first_crossing",

@@ -5,7 +5,8 @@ its z-depth divided by ``z_per_t``, 0 where the sensor gave none. Rays are those
 (``RaySamples.ray_index`` selects their observations). A ray ``mask`` (R,) bool removes rays from every term;
 rays with invalid depth are also removed from the depth, SDF and free-space terms.
 
-- colour: mean over rays and channels of |C - C_gt| (Vox-Fusion's mean, so its weight 0.5 keeps its meaning);
+- colour: mean over rays and channels of |C - C_gt| (Vox-Fusion's mean, so its weight 0.5 keeps its meaning),
+  or with ``color_norm="mse"`` of (C - C_gt)^2 (mapping's default, see ``MappingConfig.color_loss``);
 - depth: mean over rays with valid depth of |D - D_gt|;
 - SDF: the paper's ``1/|R| sum_rays 1/|S_r| sum_{s in S_r} (s - (D_gt - t))^2`` over the samples S_r of a ray
   inside the truncation band ``|D_gt - t| < st``; |R| counts the rays with valid depth;
@@ -20,6 +21,7 @@ Empty terms are 0 (with a graph, so backward still works).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 
@@ -28,6 +30,7 @@ from neuv_slam.render.volume import RenderOut
 __all__ = [
     "LossWeights",
     "color_l1",
+    "color_mse",
     "depth_l1",
     "depth_noise_weights",
     "free_space_loss",
@@ -49,6 +52,7 @@ class LossWeights:
     sdf: float = 5000.0
     free_space: float = 10.0
     depth_noise_power: float = 0.0  # p of depth_noise_weights (0 = every ray alike, the paper's)
+    color_norm: Literal["l1", "mse"] = "l1"  # the colour term: color_l1 or color_mse
 
 
 def _ray_mask(mask: torch.Tensor | None, n: int, device: torch.device) -> torch.Tensor:
@@ -77,16 +81,29 @@ def _check_samples(
         raise ValueError(f"losses: depth_gt must be ({sdf.shape[0]},), got {tuple(depth_gt.shape)}")
 
 
+def _check_colors(color: torch.Tensor, color_gt: torch.Tensor, name: str) -> None:
+    if color.dim() != 2 or color.shape[1] != 3 or color_gt.shape != color.shape:
+        raise ValueError(
+            f"{name}: expected two (R, 3) tensors, got {tuple(color.shape)}, {tuple(color_gt.shape)}"
+        )
+
+
 def color_l1(
     color: torch.Tensor, color_gt: torch.Tensor, mask: torch.Tensor | None = None
 ) -> torch.Tensor:
     """color, color_gt: (R, 3) in [0, 1]; mask: (R,) bool or None. Returns () mean |color - color_gt|."""
-    if color.dim() != 2 or color.shape[1] != 3 or color_gt.shape != color.shape:
-        raise ValueError(
-            f"color_l1: expected two (R, 3) tensors, got {tuple(color.shape)}, {tuple(color_gt.shape)}"
-        )
+    _check_colors(color, color_gt, "color_l1")
     m = _ray_mask(mask, color.shape[0], color.device)
     return _masked_mean((color - color_gt).abs(), m[:, None])
+
+
+def color_mse(
+    color: torch.Tensor, color_gt: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """color, color_gt: (R, 3) in [0, 1]; mask: (R,) bool or None. Returns () mean (color - color_gt)^2."""
+    _check_colors(color, color_gt, "color_mse")
+    m = _ray_mask(mask, color.shape[0], color.device)
+    return _masked_mean((color - color_gt).square(), m[:, None])
 
 
 def depth_noise_weights(
@@ -171,6 +188,9 @@ def free_space_loss(
     return _masked_mean((sdf - truncation) ** 2, front)
 
 
+_COLOR_TERMS = {"l1": color_l1, "mse": color_mse}
+
+
 def total_loss(
     render: RenderOut,
     sdf: torch.Tensor,
@@ -192,13 +212,17 @@ def total_loss(
     """
     if not truncation > 0:
         raise ValueError(f"total_loss: truncation must be > 0 metres, got {truncation}")
+    if weights.color_norm not in _COLOR_TERMS:
+        raise ValueError(
+            f"total_loss: color_norm must be one of {sorted(_COLOR_TERMS)}, got {weights.color_norm!r}"
+        )
     m = _ray_mask(mask, sdf.shape[0], sdf.device)
     shown = m & render.ok
     w = None
     if weights.depth_noise_power > 0:
         w = depth_noise_weights(depth_gt, weights.depth_noise_power, m)
     parts = {
-        "rgb": color_l1(render.color, color_gt, shown),
+        "rgb": _COLOR_TERMS[weights.color_norm](render.color, color_gt, shown),
         "depth": depth_l1(render.depth, depth_gt, shown, w),
         "sdf": sdf_loss(sdf, t, valid, depth_gt, truncation, m, w),
         "free_space": free_space_loss(sdf, t, valid, depth_gt, truncation, m),

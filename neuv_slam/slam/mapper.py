@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -14,7 +15,7 @@ from neuv_slam.geometry import pixel_rays, retract_pose
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
-__all__ = ["Keyframe", "Mapper", "concat_rays", "field_optimizers"]
+__all__ = ["Keyframe", "Mapper", "concat_rays", "field_optimizers", "refinement_lr_scale"]
 
 
 @dataclass
@@ -68,6 +69,21 @@ def field_optimizers(field: VoxelField, cfg: MappingConfig) -> list[torch.optim.
     if field.sparse_grad:
         return [torch.optim.SparseAdam(vertices), torch.optim.Adam([decoder])]
     return [torch.optim.Adam([*vertices, decoder])]
+
+
+def refinement_lr_scale(it: int, iters: int) -> float:
+    """Factor on the mapping rates at step `it` of `iters` of the global refinement: a half cosine
+    from 1 to 0.01. Adam at a fixed rate keeps moving each parameter by about the rate, so a
+    refinement that ends at full rate leaves the colour field jittering (Replica excerpt, 900 extra
+    steps: 26.70 dB at a fixed rate, 26.82 dB decayed; docs/results.md, "Colour term of mapping")."""
+    return max(0.5 * (1.0 + math.cos(math.pi * it / iters)), 0.01)
+
+
+def _set_rates(opts: list[torch.optim.Optimizer], base: list[list[float]], scale: float) -> None:
+    """Every param group's rate to its base rate (one list per optimiser) times scale."""
+    for opt, lrs in zip(opts, base, strict=True):
+        for group, lr in zip(opt.param_groups, lrs, strict=True):
+            group["lr"] = lr * scale
 
 
 def concat_rays(batches: list[RayBatch]) -> RayBatch:
@@ -167,7 +183,9 @@ class Mapper:
         self, batches: list[RayBatch], pose_opt: torch.optim.Optimizer | None, t0: float
     ) -> None:
         """One optimiser step of the field (and the poses) on the rays; t0: its perf_counter start."""
-        loss, _, _ = self.nmap.ray_loss(concat_rays(batches), self.loss_cfg, jitter=self.gen)
+        loss, _, _ = self.nmap.ray_loss(
+            concat_rays(batches), self.loss_cfg, jitter=self.gen, color_norm=self.cfg.color_loss
+        )
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
         if pose_opt is not None:
@@ -185,7 +203,8 @@ class Mapper:
 
         During the run a keyframe is optimised only when it falls in a window; this pass fits the
         whole map to all of them at once, before the mesh is extracted. The trajectory keeps the
-        poses the frames were given online.
+        poses the frames were given online. The rates follow `refinement_lr_scale`; the optimisers
+        get their own rates back afterwards.
         """
         if iters <= 0 or not self.keyframes:
             return
@@ -194,13 +213,19 @@ class Mapper:
         xis = [torch.zeros(6, device=device, requires_grad=True) for _ in range(n_posed)]
         pose_opt = torch.optim.Adam(xis, lr=self.cfg.lr_pose) if xis else None
         per = max(1, self.cfg.rays // len(self.keyframes))
-        for _ in range(iters):
-            t0 = time.perf_counter()
-            batches = []
-            for i, kf in enumerate(self.keyframes):
-                pose = retract_pose(kf.c2w, xis[i - 1]) if xis and i > 0 else kf.c2w
-                batches.append(kf.random_rays(per, pose, self.gen))
-            self._iterate(batches, pose_opt, t0)
+        opts = [*self.optimizers, *([pose_opt] if pose_opt is not None else [])]
+        base_lr = [[g["lr"] for g in opt.param_groups] for opt in opts]
+        try:
+            for it in range(iters):
+                t0 = time.perf_counter()
+                _set_rates(opts, base_lr, refinement_lr_scale(it, iters))
+                batches = []
+                for i, kf in enumerate(self.keyframes):
+                    pose = retract_pose(kf.c2w, xis[i - 1]) if xis and i > 0 else kf.c2w
+                    batches.append(kf.random_rays(per, pose, self.gen))
+                self._iterate(batches, pose_opt, t0)
+        finally:  # an interrupted refinement must not leave decayed rates in the checkpoint
+            _set_rates(opts, base_lr, 1.0)
         with torch.no_grad():
             for kf, xi in zip(self.keyframes[1:], xis, strict=False):
                 kf.c2w = retract_pose(kf.c2w, xi)

@@ -205,11 +205,13 @@ class NeuralMap:
         loss_cfg: LossConfig,
         jitter: torch.Generator | None = None,
         outlier_factor: float = 0.0,
+        color_norm: str = "l1",
     ) -> tuple[torch.Tensor, dict, RayRender]:
         """The rendering loss of a ray batch (all rays must have valid observed depth).
 
         outlier_factor > 0 drops rays whose depth residual exceeds that many times the median
         residual of the batch (occlusions, moving objects and depth noise would otherwise dominate).
+        color_norm: the colour term, "l1" (tracking) or "mse" (mapping.color_loss).
         Returns the scalar loss, its parts and the render. Rays that hit no voxel do not contribute.
         """
         far, near = self.train_far(rays.t_gt), self.train_near(rays.t_gt)
@@ -228,7 +230,7 @@ class NeuralMap:
             rays.rgb_gt[k],
             t_gt,
             self.render_cfg.truncation,
-            LossWeights(**dataclasses.asdict(loss_cfg)),
+            LossWeights(**dataclasses.asdict(loss_cfg), color_norm=color_norm),
             mask=mask,
         )
         return loss, parts, rr
