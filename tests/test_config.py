@@ -251,6 +251,8 @@ def test_shipped_dataset_settings():
     assert (tum.map.voxel_size, tum.output.mesh_spacing) == (0.1, 0.025)
     assert (fine.map.voxel_size, fine.output.mesh_spacing) == (0.1, 0.025)
     assert load_config(CONFIGS / "replica" / "room0.yaml").map.voxel_size == 0.2
+    # Replica's longer final refinement reaches the fine preset too; ScanNet keeps base's.
+    assert (fine.mapping.final_iters, scannet.mapping.final_iters) == (3000, 1500)
     assert scannet.map.voxel_size == 0.2
     assert load_config(CONFIGS / "demo.yaml").data.dataset == "synthetic"
     paper = load_config(CONFIGS / "base.yaml")
