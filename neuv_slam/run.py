@@ -20,6 +20,7 @@ import torch
 
 from neuv_slam.config import Config, ConfigError, load_config, save_config
 from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
+from neuv_slam.slam.checkpoint import CheckpointError, load_checkpoint
 from neuv_slam.slam.pipeline import Interrupted, is_complete, run_slam
 
 __all__ = ["build_parser", "main", "run_slam"]
@@ -127,6 +128,7 @@ def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
             raise ConfigError(f"--resume {out_dir}: no checkpoint.pt there (nothing to continue)")
         if is_complete(out_dir):
             raise ConfigError(f"--resume {out_dir}: that run already finished (metrics.json)")
+        load_checkpoint(out_dir / "checkpoint.pt")  # refused before anything is touched
     elif args.config:
         config_path = Path(args.config)
     else:
@@ -157,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg, dataset, out_dir = _prepare(args)
-    except (ConfigError, DatasetError) as e:
+    except (ConfigError, DatasetError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -172,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log_handler = _open_log(out_dir / "log.txt")
     try:
         metrics = run_slam(cfg, dataset, out_dir, resume=bool(args.resume))
-    except (ConfigError, DatasetError) as e:  # e.g. an image missing mid-sequence
+    except (ConfigError, DatasetError, CheckpointError) as e:  # e.g. an image missing mid-run
         print(f"error: {e} (run folder {out_dir} left unfinished)", file=sys.stderr)
         return 2
     except Interrupted as e:

@@ -153,7 +153,7 @@ def assert_gone(pids: list[int], timeout: float = 5.0) -> None:
 
 
 def final_state(run_dir: Path) -> dict:
-    return torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
+    return torch.load(run_dir / "checkpoint.pt", weights_only=True, map_location="cpu")
 
 
 def poses(run_dir: Path) -> np.ndarray:

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from neuv_slam.config import load_config
@@ -122,3 +123,44 @@ def test_help_documents_every_option():
     )
     for option in ("config", "--output", "--set", "--preset", "--resume", "KEY=VALUE"):
         assert option in result.stdout
+
+
+class _Payload:
+    """Unpickling this calls `marker.touch()`: what a crafted checkpoint would do with os.system."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_resume_refuses_a_crafted_checkpoint(tmp_path, folder_config, capsys):
+    out = tmp_path / "run"
+    assert main([str(folder_config), "--output", str(out), "--set", "data.max_frames=2"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    (out / "metrics.json").write_text(json.dumps({**metrics, "complete": False}))
+    state = torch.load(out / "checkpoint.pt", weights_only=True)  # a real one loads safely
+    marker = tmp_path / "executed"
+    torch.save({**state, "extra": _Payload(marker)}, out / "checkpoint.pt")
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(["--resume", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "checkpoint.pt" in err[0]
+    assert "refused" in err[0]
+    assert not marker.exists()  # nothing ran
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before  # nothing touched
+
+
+def test_resume_refuses_a_truncated_checkpoint(tmp_path, folder_config, capsys):
+    out = tmp_path / "run"
+    assert main([str(folder_config), "--output", str(out), "--set", "data.max_frames=2"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    (out / "metrics.json").write_text(json.dumps({**metrics, "complete": False}))
+    ckpt = out / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
+    capsys.readouterr()
+    assert main(["--resume", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "not a readable checkpoint" in err[0]

@@ -101,7 +101,7 @@ def test_tum_run_writes_tracked_poses_and_retimes_them_on_request(tum_dir, tmp_p
         out = tmp_path / str(retime)
         out.mkdir()
         run_slam(cfg, ds, out)
-        ckpt = torch.load(out / "checkpoint.pt", weights_only=False)["traj"]
+        ckpt = torch.load(out / "checkpoint.pt", weights_only=True)["traj"]
         stamps, _ = read_tum(out / "traj_est.tum")
         np.testing.assert_array_equal(stamps, ds.timestamps)
         np.testing.assert_array_equal(ckpt["depth_timestamps"], ds.depth_timestamps)

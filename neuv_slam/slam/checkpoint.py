@@ -1,7 +1,15 @@
-"""Reading a run folder back: config, map and poses, for evaluation and re-rendering."""
+"""Checkpoints: written atomically, read without executing anything; a run folder read back.
+
+A checkpoint holds only tensors, numbers, strings, None, lists and dicts, and is read with
+`torch.load(weights_only=True)`, so a crafted file cannot run code on `--resume` (a pickle that
+asks for any other object is refused with CheckpointError).
+"""
 
 from __future__ import annotations
 
+import io
+import os
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,7 +20,46 @@ from neuv_slam.config import Config, load_config
 from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.slam.system import SlamSystem
 
-__all__ = ["RunState", "load_run"]
+__all__ = ["CheckpointError", "RunState", "load_checkpoint", "load_run", "save_checkpoint"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read safely: truncated, corrupt, or holding pickled objects."""
+
+
+def save_checkpoint(state: dict, path: str | Path) -> None:
+    """Write `state` to `path` through a temporary file renamed over it, so that a crash while
+    writing leaves the previous checkpoint intact."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(
+    source: str | Path | bytes, map_location: torch.device | str = "cpu"
+) -> dict:
+    """Read a checkpoint (a path, or the bytes of one) with `weights_only=True`.
+
+    Raises CheckpointError naming the file when it cannot be read or asks to unpickle anything
+    but tensors and plain containers (a crafted or foreign file, or one from before 2026-12-17,
+    when checkpoints still pickled classes).
+    """
+    name = "the checkpoint received" if isinstance(source, bytes) else str(source)
+    f = io.BytesIO(source) if isinstance(source, bytes) else source
+    try:
+        state = torch.load(f, weights_only=True, map_location=map_location)
+    except pickle.UnpicklingError as e:
+        lines = [ln for ln in str(e).splitlines() if "Unpickler error" in ln] or [type(e).__name__]
+        raise CheckpointError(
+            f"{name}: refused, it holds objects other than tensors and plain containers "
+            f"({lines[0].strip()}); it may be crafted, or written before 2026-12-17"
+        ) from e
+    except (RuntimeError, EOFError, OSError, ValueError) as e:
+        raise CheckpointError(f"{name}: not a readable checkpoint ({e})") from e
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{name}: not a checkpoint (holds {type(state).__name__})")
+    return state
 
 
 @dataclass
@@ -40,7 +87,7 @@ def load_run(run_dir: str | Path, device: str = "cpu") -> RunState:
         )
     cfg = load_config(run_dir / "config.yaml")
     system = SlamSystem(cfg, device)
-    system.load_state_dict(torch.load(ckpt, weights_only=False, map_location=device))
+    system.load_state_dict(load_checkpoint(ckpt, device))
     est, _ = system.traj.arrays()
     return RunState(
         cfg=cfg,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -53,8 +54,12 @@ class Keyframe:
             "v": self.v,
             "rgb": self.rgb,
             "depth": self.depth,
-            "intrinsics": self.intrinsics,
+            "intrinsics": dataclasses.asdict(self.intrinsics),
         }
+
+    @classmethod
+    def from_state(cls, state: dict) -> Keyframe:
+        return cls(**{**state, "intrinsics": Intrinsics(**state["intrinsics"])})
 
 
 def field_optimizers(field: VoxelField, cfg: MappingConfig) -> list[torch.optim.Optimizer]:
@@ -248,7 +253,7 @@ class Mapper:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.keyframes = [Keyframe(**kf) for kf in state["keyframes"]]
+        self.keyframes = [Keyframe.from_state(kf) for kf in state["keyframes"]]
         self.frames_since_kf = state["frames_since_kf"]
         self.optimizers = field_optimizers(self.nmap.field, self.cfg)
         # Checkpoints written before mapping.vertex_optimizer hold the one dense Adam as "optimizer".

@@ -20,6 +20,7 @@ import torch
 
 from neuv_slam.config import Config
 from neuv_slam.datasets import make_dataset
+from neuv_slam.slam.checkpoint import load_checkpoint
 from neuv_slam.slam.system import SlamSystem, initial_pose
 from neuv_slam.slam.tracker import predict_pose
 
@@ -180,7 +181,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
     fail_at = _fail_at("mapper")
     wall_before = 0.0
     if checkpoint:
-        state = torch.load(checkpoint, weights_only=False, map_location=device)
+        state = load_checkpoint(checkpoint, device)
         system.load_state_dict(state)
         wall_before = float(state.get("wall_s", 0.0))
     else:

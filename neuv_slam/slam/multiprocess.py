@@ -41,7 +41,6 @@ children (`split_threads`); the mapper gets the larger half.
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 import queue
@@ -57,6 +56,7 @@ from tqdm import tqdm
 
 from neuv_slam.config import Config, ConfigError
 from neuv_slam.datasets.base import RGBDDataset
+from neuv_slam.slam.checkpoint import load_checkpoint, save_checkpoint
 from neuv_slam.slam.mp_workers import (
     FAIL_ENV,
     FAIL_KIND_ENV,
@@ -251,7 +251,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     if resume:
         if not Path(checkpoint).is_file():
             raise ConfigError(f"--resume {out_dir}: no {CHECKPOINT} there to continue from")
-        initial = int(torch.load(checkpoint, weights_only=False, map_location="cpu")["frames_done"])
+        initial = int(load_checkpoint(checkpoint)["frames_done"])
     ctx = mp.get_context("spawn")
     link = Link(
         events=ctx.Queue(),
@@ -297,7 +297,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     finally:
         sup.close()
         _join(procs)
-    state = torch.load(io.BytesIO(result["state"]), weights_only=False, map_location=mapper_dev)
+    state = load_checkpoint(result["state"], mapper_dev)
     system = SlamSystem(cfg, mapper_dev)
     system.load_state_dict(state)
     interrupted = system.frames_done < len(dataset)
@@ -327,7 +327,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     )
     metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete=not interrupted)
     if interrupted:
-        torch.save({**system.state_dict(), "wall_s": wall_s}, out_dir / CHECKPOINT)
+        save_checkpoint({**system.state_dict(), "wall_s": wall_s}, out_dir / CHECKPOINT)
         raise Interrupted(
             f"stopped after {system.frames_done} of {len(dataset)} frames; "
             f"continue with --resume {out_dir}"

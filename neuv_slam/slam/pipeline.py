@@ -23,6 +23,7 @@ from neuv_slam.config import Config
 from neuv_slam.datasets.base import RGBDDataset
 from neuv_slam.datasets.frame import Frame
 from neuv_slam.eval.image_metrics import psnr
+from neuv_slam.slam.checkpoint import load_checkpoint, save_checkpoint
 from neuv_slam.slam.outputs import (
     memory_metrics,
     merge_metrics,
@@ -217,7 +218,7 @@ def write_run_outputs(
     write_trajectories(out_dir, system.traj, retime)
     plot_trajectory(out_dir / "plots" / "trajectory.png", system.traj, retime)
     if cfg.output.save_checkpoint or not complete:
-        torch.save(system.state_dict(), out_dir / CHECKPOINT)
+        save_checkpoint(system.state_dict(), out_dir / CHECKPOINT)
     mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
     n = len(system.traj.indices)
     metrics: dict = {
@@ -265,7 +266,7 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
     system = SlamSystem(cfg, device)
     wall_before = 0.0
     if resume:
-        state = torch.load(out_dir / CHECKPOINT, weights_only=False, map_location=device)
+        state = load_checkpoint(out_dir / CHECKPOINT, device)
         system.load_state_dict(state)
         wall_before = float(state.get("wall_s", 0.0))
     start = system.frames_done
@@ -320,7 +321,7 @@ def run_slam(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = Fa
     if interrupted:
         state = system.state_dict()
         state["wall_s"] = wall_s
-        torch.save(state, out_dir / CHECKPOINT)
+        save_checkpoint(state, out_dir / CHECKPOINT)
         raise Interrupted(
             f"stopped after {system.frames_done} of {len(dataset)} frames; "
             f"continue with --resume {out_dir}"

@@ -55,18 +55,21 @@ class Trajectory:
         return est, gt
 
     def state_dict(self) -> dict:
+        """Poses as float64 tensors (a checkpoint holds no numpy objects: checkpoint.py)."""
         return dict(
-            indices=self.indices,
-            timestamps=self.timestamps,
-            c2w=self.c2w,
-            gt=self.gt,
-            depth_timestamps=self.depth_timestamps,
+            indices=list(self.indices),
+            timestamps=list(self.timestamps),
+            c2w=[torch.from_numpy(p) for p in self.c2w],
+            gt=[None if g is None else torch.from_numpy(np.asarray(g)) for g in self.gt],
+            depth_timestamps=list(self.depth_timestamps),
         )
 
     @classmethod
     def from_state_dict(cls, state: dict) -> Trajectory:
         state = dict(state)
         state.setdefault("depth_timestamps", [float("nan")] * len(state["timestamps"]))
+        state["c2w"] = [np.asarray(p.cpu(), dtype=np.float64) for p in state["c2w"]]
+        state["gt"] = [None if g is None else np.asarray(g.cpu()) for g in state["gt"]]
         return cls(**state)
 
 
