@@ -36,9 +36,7 @@ def save_checkpoint(state: dict, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(
-    source: str | Path | bytes, map_location: torch.device | str = "cpu"
-) -> dict:
+def load_checkpoint(source: str | Path | bytes, map_location: torch.device | str = "cpu") -> dict:
     """Read a checkpoint (a path, or the bytes of one) with `weights_only=True`.
 
     Raises CheckpointError naming the file when it cannot be read or asks to unpickle anything
