@@ -20,8 +20,8 @@ import torch
 
 from neuv_slam.config import Config, ConfigError, load_config, save_config
 from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
-from neuv_slam.slam.checkpoint import CheckpointError, load_checkpoint
-from neuv_slam.slam.pipeline import Interrupted, is_complete, run_slam
+from neuv_slam.runs.folder import CheckpointError, Interrupted, is_complete, load_checkpoint
+from neuv_slam.runs.runner import run_slam
 
 __all__ = ["build_parser", "main", "run_slam"]
 

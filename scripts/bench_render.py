@@ -27,11 +27,11 @@ import torch
 
 from neuv_slam.config import MappingConfig
 from neuv_slam.datasets.synthetic import make_scene, synthetic_intrinsics
-from neuv_slam.datasets.synthetic_scene import render_view
-from neuv_slam.eval.timing import cpu_model
+from neuv_slam.datasets.synthetic.scene import render_view
 from neuv_slam.field.vdf import VoxelField, sdf_from_depth
 from neuv_slam.geometry import backproject_depth, pixel_rays, transform_points
 from neuv_slam.map import HashMV, edge_mask
+from neuv_slam.metrics.timing import cpu_model
 from neuv_slam.render import LossWeights, field_at_samples, render_rays, sample_rays, total_loss
 from neuv_slam.slam.mapper import field_optimizers
 

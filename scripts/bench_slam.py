@@ -19,8 +19,8 @@ import torch
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.eval.timing import cpu_model
-from neuv_slam.slam.pipeline import run_slam
+from neuv_slam.metrics.timing import cpu_model
+from neuv_slam.runs.runner import run_slam
 
 
 def main() -> None:

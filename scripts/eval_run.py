@@ -6,7 +6,7 @@
 
 ATE / RPE, reconstruction (Acc, Comp, Ratio) and rendering (PSNR, SSIM, MS-SSIM, LPIPS, depth L1)
 metrics are merged into RUN_DIR/metrics.json; what each is and how it is paired, culled and
-rendered: neuv_slam/eval/run_eval.py, which holds the evaluation (this script is its command line).
+rendered: neuv_slam/runs/evaluate.py, which holds the evaluation (this script is its command line).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from neuv_slam.eval.run_eval import build_parser, evaluate
+from neuv_slam.runs.evaluate import build_parser, evaluate
 
 __all__ = ["build_parser", "evaluate", "main"]
 

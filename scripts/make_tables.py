@@ -5,7 +5,7 @@
 
 Each RUN_DIR is a run folder (config.yaml + metrics.json) or a folder searched for them (skipping
 `_logs`, `_stale` and other `_`/`.` folders). Writes OUT/tables.md, OUT/tables.tex and
-OUT/tables.json (the cell statistics). The grouping rules are in neuv_slam/eval/tables.py.
+OUT/tables.json (the cell statistics). The grouping rules are in neuv_slam/experiments/tables.py.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from neuv_slam.eval.tables import (
+from neuv_slam.experiments.tables import (
     IGNORED_KEYS,
     build_tables,
     discover_runs,

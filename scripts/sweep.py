@@ -8,7 +8,7 @@
 Built-in grids (the paper's ablations): canny (8 Canny threshold pairs on Replica room0),
 activation (SDF post/pre/none on the 8 Replica scenes), resolution (multires 0.2 vs single 0.1 vs
 single 0.2 on the 8 Replica scenes). The grid file format, the folder layout and the resumption
-rules are described in neuv_slam/eval/sweep.py. Without --grid, the configs are run as they are
+rules are described in neuv_slam/experiments/sweep.py. Without --grid, the configs are run as they are
 (N seeds each), which is what scripts/run_{replica,scannet,tum}.sh do.
 """
 
@@ -21,8 +21,8 @@ import shlex
 import sys
 from pathlib import Path
 
-from neuv_slam.eval import tables
-from neuv_slam.eval.sweep import (
+from neuv_slam.experiments import tables
+from neuv_slam.experiments.sweep import (
     BUILTIN_GRIDS,
     EVAL_SCRIPT,
     Grid,

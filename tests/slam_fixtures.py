@@ -25,7 +25,7 @@ import torch
 
 from neuv_slam.config import Config, load_config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.slam.pipeline import run_slam
+from neuv_slam.runs.runner import run_slam
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO = REPO / "configs" / "demo.yaml"

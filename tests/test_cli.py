@@ -13,7 +13,7 @@ import yaml
 
 from neuv_slam.config import load_config
 from neuv_slam.run import main
-from neuv_slam.slam.pipeline import is_complete
+from neuv_slam.runs.folder import is_complete
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -10,7 +10,7 @@ import torch
 from scipy.ndimage import gaussian_filter
 from skimage.metrics import structural_similarity
 
-from neuv_slam.eval.image_metrics import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
+from neuv_slam.metrics.image import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 TUM_RGB = DATA / "tum_fr1_xyz_first150" / "rgb"

@@ -8,7 +8,7 @@ import trimesh
 from scipy.spatial.distance import cdist
 from scipy.special import erfcx
 
-from neuv_slam.eval.reconstruction import (
+from neuv_slam.metrics.reconstruction import (
     cull_mesh,
     icp_align,
     observed_vertex_mask,

@@ -1,4 +1,4 @@
-"""The run-folder evaluation library (neuv_slam/eval/run_eval.py and its parts) behind scripts/eval_run.py.
+"""The run-folder evaluation library (neuv_slam/runs/evaluate.py and its parts) behind scripts/eval_run.py.
 
 The end-to-end checks of the evaluation on a run of the built-in scene are in tests/test_tables.py
 (they feed the tables); here: the script is only the command line, timestamp pairing against a loop,
@@ -13,9 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuv_slam.eval import render_eval, run_eval, run_folder
-from neuv_slam.eval.run_folder import TIMESTAMP_TOL, pair_timestamps, read_estimate
-from neuv_slam.eval.trajectory import write_matrices, write_tum
+from neuv_slam.metrics.trajectory import write_matrices, write_tum
+from neuv_slam.runs import evaluate as run_eval
+from neuv_slam.runs import inputs as run_folder
+from neuv_slam.runs import render_eval
+from neuv_slam.runs.inputs import TIMESTAMP_TOL, pair_timestamps, read_estimate
 
 REPO = Path(__file__).resolve().parents[1]
 

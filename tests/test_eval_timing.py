@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from neuv_slam.eval.timing import (
+from neuv_slam.metrics.timing import (
     StageTimer,
     Timer,
     module_mb,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from neuv_slam.eval.trajectory import (
+from neuv_slam.metrics.trajectory import (
     ate,
     interpolate_poses,
     read_matrices,
@@ -248,7 +248,7 @@ def test_file_errors_name_file_and_line(tmp_path):
 def test_eval_package_all_names_import():
     import importlib
 
-    eval_pkg = importlib.import_module("neuv_slam.eval")
+    eval_pkg = importlib.import_module("neuv_slam.metrics")
     assert len(eval_pkg.__all__) == len(set(eval_pkg.__all__))
     for name in eval_pkg.__all__:
         assert getattr(eval_pkg, name) is not None, name

@@ -21,7 +21,7 @@ import torch
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.eval.image_metrics import psnr
+from neuv_slam.metrics.image import psnr
 from neuv_slam.slam.system import SlamSystem
 
 FIT = range(0, 24, 3)

@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 import torch
 
-from neuv_slam.eval.lpips import LPIPS_INSTALL, LPIPSUnavailable, lpips, lpips_available
+from neuv_slam.metrics.lpips import LPIPS_INSTALL, LPIPSUnavailable, lpips, lpips_available
 
 # The package re-exports the function `lpips`, which shadows the submodule's attribute name.
-lpips_mod = importlib.import_module("neuv_slam.eval.lpips")
+lpips_mod = importlib.import_module("neuv_slam.metrics.lpips")
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 TUM_RGB = DATA / "tum_fr1_xyz_first150" / "rgb"

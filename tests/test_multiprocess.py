@@ -1,6 +1,6 @@
 """The two-process mode (issue 4): accuracy against sequential, failures, Ctrl-C, sync policy, growth.
 
-Failures are injected through environment variables (neuv_slam/slam/multiprocess.py, FAIL_ENV):
+Failures are injected through environment variables (neuv_slam/runs/multiprocess.py, FAIL_ENV):
 the failing child prints the unix time of its failure, so "exits within seconds" is measured from
 the failure itself rather than from process start-up.
 """
@@ -17,8 +17,9 @@ import pytest
 import slam_fixtures as sf
 
 from neuv_slam.datasets import make_dataset
-from neuv_slam.slam.multiprocess import FAIL_ENV, FAIL_KIND_ENV, ProcessFailed, split_threads
-from neuv_slam.slam.pipeline import is_complete, run_slam
+from neuv_slam.runs.folder import is_complete
+from neuv_slam.runs.multiprocess import FAIL_ENV, FAIL_KIND_ENV, ProcessFailed, split_threads
+from neuv_slam.runs.runner import run_slam
 
 FAILURE_TO_EXIT_S = 5.0
 pytestmark = pytest.mark.slow

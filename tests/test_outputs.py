@@ -15,9 +15,9 @@ from scipy.spatial.transform import Rotation
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.eval.trajectory import interpolate_poses, read_matrices, read_tum
-from neuv_slam.slam.outputs import estimate_arrays, trajectory_metrics
-from neuv_slam.slam.pipeline import run_slam
+from neuv_slam.metrics.trajectory import interpolate_poses, read_matrices, read_tum
+from neuv_slam.runs.outputs import estimate_arrays, trajectory_metrics
+from neuv_slam.runs.runner import run_slam
 from neuv_slam.slam.system import Trajectory
 
 

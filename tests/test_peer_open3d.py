@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuv_slam.eval.run_folder import read_estimate
+from neuv_slam.runs.inputs import read_estimate
 
 pytest.importorskip("open3d", reason="open3d is an eval dependency")
 REPO = Path(__file__).resolve().parents[1]

@@ -20,8 +20,8 @@ from evo.tools import file_interface
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.eval.trajectory import read_matrices
-from neuv_slam.slam.checkpoint import load_run
+from neuv_slam.metrics.trajectory import read_matrices
+from neuv_slam.runs.folder import load_run
 
 CONTRACT = [
     "config.yaml",

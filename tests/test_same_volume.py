@@ -17,7 +17,8 @@ import slam_fixtures as sf
 import torch
 
 from neuv_slam.datasets import make_dataset
-from neuv_slam.slam.pipeline import run_slam, write_run_outputs
+from neuv_slam.runs.outputs import write_run_outputs
+from neuv_slam.runs.runner import run_slam
 from neuv_slam.slam.system import SlamSystem
 
 EVERY = 5

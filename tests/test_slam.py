@@ -15,8 +15,8 @@ import pytest
 import slam_fixtures as sf
 import torch
 
-from neuv_slam.eval.trajectory import read_tum
-from neuv_slam.slam.pipeline import is_complete
+from neuv_slam.metrics.trajectory import read_tum
+from neuv_slam.runs.folder import is_complete
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from neuv_slam.config import ConfigError
-from neuv_slam.eval.sweep import (
+from neuv_slam.experiments.sweep import (
     GridError,
     execute_job,
     expand_grid,
@@ -332,8 +332,8 @@ def test_execute_job_never_raises(tmp_path):
 
 
 def test_every_public_name_imports():
-    import neuv_slam.eval.sweep as sweep
-    import neuv_slam.eval.sweep_grid as sweep_grid
+    import neuv_slam.experiments.sweep as sweep
+    import neuv_slam.experiments.sweep_grid as sweep_grid
 
     for module in (sweep, sweep_grid):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__

@@ -20,7 +20,8 @@ import torch
 from neuv_slam.config import DataConfig, SyntheticConfig
 from neuv_slam.datasets import DatasetError, make_dataset
 from neuv_slam.datasets import synthetic as syn
-from neuv_slam.datasets import synthetic_scene as scn
+from neuv_slam.datasets.synthetic import generator as gen
+from neuv_slam.datasets.synthetic import scene as scn
 from neuv_slam.geometry import backproject_depth, pose_distance, transform_points
 
 o3d = pytest.importorskip("open3d")
@@ -123,12 +124,12 @@ def _tex() -> scn.Texture:
 @pytest.mark.parametrize(
     "prim",
     [
-        scn.Box(np.array([0.3, -0.2, 0.5]), syn._rot_z(0.7), np.array([0.4, 0.25, 0.5]), _tex()),
+        scn.Box(np.array([0.3, -0.2, 0.5]), gen._rot_z(0.7), np.array([0.4, 0.25, 0.5]), _tex()),
         scn.Sphere(np.array([0.1, 0.2, 0.3]), 0.35, _tex()),
         scn.Cylinder(np.array([0.0, 0.0, 0.4]), np.eye(3), 0.3, 0.4, _tex()),
         scn.Cylinder(
             np.array([0.2, 0.1, 0.3]),
-            syn._rot_z(0.4) @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+            gen._rot_z(0.4) @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
             0.15,
             0.45,
             _tex(),

@@ -17,10 +17,16 @@ import trimesh
 
 from neuv_slam.config import load_config, save_config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.eval.lpips import lpips_available
-from neuv_slam.eval.reconstruction import cull_mesh, reconstruction_metrics
-from neuv_slam.eval.tables import build_tables, discover_runs, load_run, to_latex, to_markdown
-from neuv_slam.eval.trajectory import write_matrices, write_tum
+from neuv_slam.experiments.tables import (
+    build_tables,
+    discover_runs,
+    load_run,
+    to_latex,
+    to_markdown,
+)
+from neuv_slam.metrics.lpips import lpips_available
+from neuv_slam.metrics.reconstruction import cull_mesh, reconstruction_metrics
+from neuv_slam.metrics.trajectory import write_matrices, write_tum
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -228,7 +234,7 @@ def _script(name: str):
 
 
 class FakeState:
-    """Stands in for neuv_slam.slam.checkpoint.RunState: renders frame i as 0.9 x its colour and
+    """Stands in for neuv_slam.runs.folder.RunState: renders frame i as 0.9 x its colour and
     its depth + 2 cm, where i is the frame whose estimated pose it is asked for."""
 
     def __init__(self, dataset, est, keyframes):
@@ -400,8 +406,8 @@ def test_plot_convergence_draws_the_rising_curve(tmp_path):
 
 
 def test_every_public_name_imports():
-    import neuv_slam.eval.tables as tables
-    import neuv_slam.eval.tables_format as tables_format
+    import neuv_slam.experiments.tables as tables
+    import neuv_slam.experiments.tables_format as tables_format
 
     for module in (tables, tables_format):
         assert all(hasattr(module, name) for name in module.__all__), module.__name__

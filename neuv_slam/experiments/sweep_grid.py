@@ -16,7 +16,7 @@ Each job is one (config, variant, seed): `python -m neuv_slam.run CONFIG --outpu
 --set KEY=VALUE ...`, then `scripts/eval_run.py DIR`. Run folders are
 `<output>/<scene>/<variant>/seed<K>`, where `<scene>` is the config path below its `configs/`
 folder without `.yaml` (e.g. `replica/room0`) and `<variant>` is left out without variants.
-Running the jobs (resumably, locally or on Ray) is neuv_slam/eval/sweep.py.
+Running the jobs (resumably, locally or on Ray) is neuv_slam/experiments/sweep.py.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import numpy as np
 
 from neuv_slam.config import Config, load_config
 from neuv_slam.datasets import RGBDDataset, make_dataset
-from neuv_slam.eval.trajectory import read_matrices, read_tum
+from neuv_slam.metrics.trajectory import read_matrices, read_tum
 
 __all__ = [
     "TIMESTAMP_TOL",

@@ -3,7 +3,7 @@
 Processes. The parent starts a tracker and a mapper with the spawn start method (fork is unsafe with
 CUDA and with torch's thread pools) and only supervises: it relays their progress to log.txt and the
 progress bar, and writes the run folder from the state the mapper hands back at the end. The
-children's code is in neuv_slam/slam/mp_workers.py.
+children's code is in neuv_slam/runs/workers.py.
 
 Sharing. The mapper owns the map. After each mapping step it publishes a snapshot (a clone of the
 hashMV arrays and VDF parameters) with a version number on a queue; torch.multiprocessing moves the
@@ -56,8 +56,9 @@ from tqdm import tqdm
 
 from neuv_slam.config import Config, ConfigError
 from neuv_slam.datasets.base import RGBDDataset
-from neuv_slam.slam.checkpoint import load_checkpoint, save_checkpoint
-from neuv_slam.slam.mp_workers import (
+from neuv_slam.runs.folder import CHECKPOINT, Interrupted, load_checkpoint, merge_metrics
+from neuv_slam.runs.outputs import write_run_outputs
+from neuv_slam.runs.workers import (
     FAIL_ENV,
     FAIL_KIND_ENV,
     POLL_S,
@@ -241,9 +242,6 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
 
     Returns metrics.json's content. Raises ProcessFailed if a child fails, Interrupted after Ctrl-C.
     """
-    from neuv_slam.slam.outputs import merge_metrics
-    from neuv_slam.slam.pipeline import CHECKPOINT, Interrupted, write_run_outputs
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     checkpoint = str(out_dir / CHECKPOINT) if resume else None
@@ -327,7 +325,6 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     )
     metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete=not interrupted)
     if interrupted:
-        save_checkpoint({**system.state_dict(), "wall_s": wall_s}, out_dir / CHECKPOINT)
         raise Interrupted(
             f"stopped after {system.frames_done} of {len(dataset)} frames; "
             f"continue with --resume {out_dir}"

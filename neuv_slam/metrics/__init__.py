@@ -1,11 +1,11 @@
-"""Evaluation: trajectory, reconstruction and rendering metrics, timing and memory.
+"""Metrics: trajectory, reconstruction and rendering metrics, timing and memory (pure functions).
 
 Every metric follows the NICE-SLAM conventions (../shared/DESIGN.md, section 2) and reports the
 protocol it used.
 """
 
-from neuv_slam.eval.image_metrics import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
-from neuv_slam.eval.lpips import (
+from neuv_slam.metrics.image import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
+from neuv_slam.metrics.lpips import (
     LPIPS_INSTALL,
     AlexLPIPS,
     LPIPSUnavailable,
@@ -14,7 +14,7 @@ from neuv_slam.eval.lpips import (
     lpips_available,
     lpips_weights_path,
 )
-from neuv_slam.eval.reconstruction import (
+from neuv_slam.metrics.reconstruction import (
     cull_mesh,
     icp_align,
     observed_vertex_mask,
@@ -22,7 +22,7 @@ from neuv_slam.eval.reconstruction import (
     reconstruction_metrics,
     sample_surface,
 )
-from neuv_slam.eval.timing import (
+from neuv_slam.metrics.timing import (
     StageTimer,
     Timer,
     module_mb,
@@ -30,7 +30,7 @@ from neuv_slam.eval.timing import (
     peak_rss_mb,
     throughput,
 )
-from neuv_slam.eval.trajectory import (
+from neuv_slam.metrics.trajectory import (
     ate,
     interpolate_poses,
     read_matrices,

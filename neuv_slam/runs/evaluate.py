@@ -2,15 +2,15 @@
 
 The library behind scripts/eval_run.py (its CLI is `build_parser`'s options):
 
-- ATE and RPE (neuv_slam.eval.trajectory) of `traj_est.txt` (the poses; `traj_est.tum` gives their
+- ATE and RPE (neuv_slam.metrics.trajectory) of `traj_est.txt` (the poses; `traj_est.tum` gives their
   timestamps) against `traj_gt.tum`, paired by timestamp; without traj_gt.tum, against the dataset's
   ground truth (the dataset rebuilt from the run's config.yaml, paired by frame and checked by
-  timestamp; neuv_slam.eval.run_folder).
-- Reconstruction (neuv_slam.eval.reconstruction) of `mesh.ply` against the GT mesh (`--gt-mesh`,
+  timestamp; neuv_slam.runs.inputs).
+- Reconstruction (neuv_slam.metrics.reconstruction) of `mesh.ply` against the GT mesh (`--gt-mesh`,
   else the config's eval.gt_mesh, else the dataset's own mesh, as the built-in synthetic scene has),
   both culled to what the cameras observed (`--cull`; `--no-cull-gt` for GT meshes that are culled
   already, as Replica's cull_replica_mesh, which matches NICE-SLAM's protocol with `--cull frustum`).
-- Rendering (neuv_slam.eval.render_eval): the run's map (neuv_slam.slam.checkpoint.load_run) rendered
+- Rendering (neuv_slam.runs.render_eval): the run's map (neuv_slam.runs.folder.load_run) rendered
   at the *estimated* pose of every k-th processed frame, compared with the input frame: PSNR, SSIM,
   MS-SSIM, LPIPS (or "unavailable" and why), depth L1; comparison pictures in
   `plots/eval_render_%06d.png`.
@@ -31,10 +31,10 @@ from typing import Any
 import numpy as np
 
 from neuv_slam.datasets import RGBDDataset
-from neuv_slam.eval.render_eval import eval_rendering
-from neuv_slam.eval.run_folder import RunInputs, dataset_frames, ground_truth, read_estimate
-from neuv_slam.eval.trajectory import ate, rpe
-from neuv_slam.slam.outputs import merge_metrics
+from neuv_slam.metrics.trajectory import ate, rpe
+from neuv_slam.runs.folder import merge_metrics
+from neuv_slam.runs.inputs import RunInputs, dataset_frames, ground_truth, read_estimate
+from neuv_slam.runs.render_eval import eval_rendering
 
 __all__ = ["build_parser", "eval_reconstruction", "eval_trajectory", "evaluate"]
 
@@ -115,7 +115,7 @@ def eval_reconstruction(
     docstring), or {"unavailable": why} where the config's GT mesh is not on this machine."""
     import trimesh
 
-    from neuv_slam.eval.reconstruction import cull_mesh, reconstruction_metrics
+    from neuv_slam.metrics.reconstruction import cull_mesh, reconstruction_metrics
 
     gt_mesh_path = args.gt_mesh or inputs.cfg.eval.gt_mesh
     if not gt_mesh_path:
@@ -176,7 +176,7 @@ def _fine(mesh, max_edge: float):
 
 
 def _default_load_state(run_dir: Path, device: str):
-    from neuv_slam.slam.checkpoint import load_run
+    from neuv_slam.runs.folder import load_run
 
     return load_run(run_dir, device=device)
 

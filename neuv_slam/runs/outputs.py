@@ -1,35 +1,39 @@
-"""The run folder: trajectories, mesh, checkpoint, metrics and pictures (names are a user contract).
-
-config.yaml, log.txt                 written by the CLI
-traj_est.tum, traj_est.txt           estimate, TUM format and one 4x4 c2w per line
-traj_gt.tum                          ground truth of the processed frames, where it exists
-mesh.ply                             coloured marching-cubes mesh
-checkpoint.pt                        everything needed to resume or re-render
-metrics.json                         frames, ate, timing, memory (+ "complete": true once finished)
-plots/trajectory.png, plots/render_*.png
-"""
+"""What a run writes into its folder (names: neuv_slam/runs/folder.py): trajectories, mesh, plots,
+and the trajectory and memory blocks of metrics.json."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from neuv_slam.eval.timing import peak_rss_mb
-from neuv_slam.eval.trajectory import ate, interpolate_poses, write_matrices, write_tum
+from neuv_slam.config import Config
+from neuv_slam.datasets.base import RGBDDataset
 from neuv_slam.mesh.extract import extract_mesh, save_mesh
+from neuv_slam.metrics.image import psnr
+from neuv_slam.metrics.timing import peak_rss_mb
+from neuv_slam.metrics.trajectory import ate, interpolate_poses, write_matrices, write_tum
+from neuv_slam.runs.folder import (
+    CHECKPOINT,
+    MESH,
+    PLOTS,
+    TRAJ_EST_TUM,
+    TRAJ_EST_TXT,
+    TRAJ_GT_TUM,
+    merge_metrics,
+    save_checkpoint,
+)
 from neuv_slam.slam.neural_map import NeuralMap
-from neuv_slam.slam.system import Trajectory
+from neuv_slam.slam.system import SlamSystem, Trajectory
 
 __all__ = [
     "estimate_arrays",
-    "merge_metrics",
     "plot_trajectory",
     "save_render_plot",
     "trajectory_metrics",
+    "write_run_outputs",
     "write_trajectories",
 ]
 
@@ -68,11 +72,11 @@ def _retimes(traj: Trajectory, retime: bool) -> bool:
 
 def write_trajectories(out_dir: Path, traj: Trajectory, retime: bool) -> None:
     est, gt = estimate_arrays(traj, retime)
-    write_tum(out_dir / "traj_est.tum", traj.timestamps, est)
-    write_matrices(out_dir / "traj_est.txt", est)
+    write_tum(out_dir / TRAJ_EST_TUM, traj.timestamps, est)
+    write_matrices(out_dir / TRAJ_EST_TXT, est)
     has_gt = np.isfinite(gt).all(axis=(1, 2))
     if has_gt.any():
-        write_tum(out_dir / "traj_gt.tum", np.asarray(traj.timestamps)[has_gt], gt[has_gt])
+        write_tum(out_dir / TRAJ_GT_TUM, np.asarray(traj.timestamps)[has_gt], gt[has_gt])
 
 
 def trajectory_metrics(traj: Trajectory, retime: bool) -> dict | None:
@@ -87,26 +91,6 @@ def trajectory_metrics(traj: Trajectory, retime: bool) -> dict | None:
             "interpolated in time (output.retime_trajectory)"
         )
     return result
-
-
-def read_metrics(out_dir: Path) -> dict:
-    """The run folder's metrics.json ({} when there is none yet)."""
-    path = out_dir / "metrics.json"
-    try:
-        return json.loads(path.read_text()) if path.is_file() else {}
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
-
-
-def merge_metrics(out_dir: Path, update: dict) -> dict:
-    """Merge `update` into metrics.json key by key (other tools' keys are kept)."""
-    path = out_dir / "metrics.json"
-    data = read_metrics(out_dir)
-    data.update(update)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
-    tmp.replace(path)
-    return data
 
 
 def plot_trajectory(path: Path, traj: Trajectory, retime: bool, size: int = 640) -> None:
@@ -167,7 +151,7 @@ def save_render_plot(
 
 def write_mesh(out_dir: Path, nmap: NeuralMap, spacing: float):
     mesh = extract_mesh(nmap.hmv, nmap.field, spacing=spacing)
-    save_mesh(mesh, out_dir / "mesh.ply")
+    save_mesh(mesh, out_dir / MESH)
     return mesh
 
 
@@ -184,3 +168,92 @@ def memory_metrics(nmap: NeuralMap) -> dict:
     if torch.cuda.is_available() and nmap.device.type == "cuda":
         out["peak_cuda_mb"] = torch.cuda.max_memory_allocated(nmap.device) / 2**20
     return out
+
+
+def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Config, out_dir: Path):
+    """Rendered-vs-input pictures for a few processed frames, at most 320 px wide."""
+    n = len(traj.indices)
+    if n == 0 or cfg.output.render_frames <= 0:
+        return {}
+    picks = np.unique(np.linspace(0, n - 1, cfg.output.render_frames).round().astype(int))
+    psnrs = {}
+    for p in picks:
+        frame = dataset[int(p)] if traj.indices[p] == dataset[int(p)].index else None
+        if frame is None:
+            continue
+        k = frame.intrinsics
+        factor = max(1, int(np.ceil(k.width / 320)))
+        while k.width % factor or k.height % factor:
+            factor += 1
+        ks = k.downscaled(factor)
+        rgb, depth = system_nmap.render_image(torch.as_tensor(traj.c2w[p]), ks)
+        ref_rgb = frame.rgb[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]
+        ref_d = frame.depth[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]
+        save_render_plot(
+            out_dir / PLOTS / f"render_{frame.index:06d}.png",
+            rgb.cpu().numpy(),
+            depth.cpu().numpy(),
+            ref_rgb,
+            ref_d,
+        )
+        psnrs[frame.index] = float(psnr(rgb.cpu(), torch.as_tensor(ref_rgb)))
+    return psnrs
+
+
+def write_run_outputs(
+    system: SlamSystem,
+    dataset: RGBDDataset,
+    cfg: Config,
+    out_dir: Path,
+    wall_s: float,
+    complete: bool,
+    same_volume: dict | None = None,
+) -> dict:
+    """Everything of the run-folder contract; metrics.json gets "complete": true only when finished.
+
+    Reconstruction and full rendering metrics (culling, LPIPS, every k-th frame) are
+    scripts/eval_run.py's job: they need the GT mesh and take minutes. same_volume: the
+    same-training-volume rendering block (sequential mode); the two-process mode does not measure
+    it, which metrics.json then says (psnr null) when `eval.same_volume_every` asks for it.
+    """
+    retime = cfg.output.retime_trajectory
+    write_trajectories(out_dir, system.traj, retime)
+    plot_trajectory(out_dir / PLOTS / "trajectory.png", system.traj, retime)
+    if cfg.output.save_checkpoint or not complete:
+        # wall_s: a resumed run's clock continues from it.
+        save_checkpoint({**system.state_dict(), "wall_s": wall_s}, out_dir / CHECKPOINT)
+    mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
+    n = len(system.traj.indices)
+    metrics: dict = {
+        "frames": n,
+        "timing": {
+            "tracking_ms_per_iter": float(np.mean(system.tracking_ms))
+            if system.tracking_ms
+            else None,
+            "mapping_ms_per_iter": float(np.mean(system.mapper.iter_ms))
+            if system.mapper.iter_ms
+            else None,
+            "wall_s": wall_s,
+            "fps": n / wall_s if wall_s > 0 else None,
+            "protocol": "fps = processed frames / wall-clock seconds of the whole run "
+            "(loading, tracking, mapping; outputs excluded); per-iteration times are means of "
+            "perf_counter (CPU) around one optimiser iteration",
+        },
+        "memory": memory_metrics(system.nmap),
+        "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
+        "complete": False,
+    }
+    ate = trajectory_metrics(system.traj, retime)
+    if ate is not None:
+        metrics["ate"] = ate
+    if same_volume is not None:
+        metrics["same_volume"] = same_volume
+    elif cfg.eval.same_volume_every > 0:
+        metrics["same_volume"] = {
+            "psnr": None,
+            "protocol": f"not measured: slam.mode={cfg.slam.mode} renders no frames during the "
+            "run (only the sequential mode does)",
+        }
+    metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
+    metrics["complete"] = complete
+    return merge_metrics(out_dir, metrics)

@@ -2,7 +2,7 @@
 
 Every k-th processed frame (keyframes optionally left out) is rendered at its *estimated* pose and
 compared with the input frame: PSNR, SSIM, MS-SSIM, LPIPS (or "unavailable" and why), depth L1;
-comparison pictures go to `plots/eval_render_%06d.png` (neuv_slam/eval/run_eval.py runs it).
+comparison pictures go to `plots/eval_render_%06d.png` (neuv_slam/runs/evaluate.py runs it).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import torch
 
-from neuv_slam.eval.image_metrics import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
-from neuv_slam.eval.run_folder import RunInputs, dataset_frames
+from neuv_slam.metrics.image import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
+from neuv_slam.runs.inputs import RunInputs, dataset_frames
 
 __all__ = ["MS_SSIM_WINDOW", "eval_rendering", "save_comparison"]
 
@@ -30,9 +30,9 @@ class _Lpips:
     def __init__(self) -> None:
         self.status = "ok"
         try:
-            from neuv_slam.eval.lpips import LPIPSUnavailable, lpips
+            from neuv_slam.metrics.lpips import LPIPSUnavailable, lpips
         except ImportError as e:
-            self.status = f"unavailable: neuv_slam.eval.lpips cannot be imported ({e})"
+            self.status = f"unavailable: neuv_slam.metrics.lpips cannot be imported ({e})"
             return
         self._fn, self._unavailable = lpips, LPIPSUnavailable
 

@@ -1,7 +1,7 @@
-"""The built-in synthetic RGB-D scene: procedural layout, generation into a cache, and its loader.
+"""The built-in synthetic RGB-D scene: procedural layout and generation into a cache.
 
 `make_scene(seed)` draws a room (5-7 x 4-6 x 2.6-3 m) with textured walls, 5-8 objects and a smooth
-camera loop that keeps clear of them; `generate_scene(...)` renders it (synthetic_scene.render_view)
+camera loop that keeps clear of them; `generate_scene(...)` renders it (scene.render_view)
 into `<out_dir>/<hash of all parameters>/`:
 
     rgb/%06d.png      8-bit RGB
@@ -31,15 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from neuv_slam.datasets import register_dataset
-from neuv_slam.datasets.base import (
-    DatasetError,
-    RawImages,
-    RGBDDataset,
-    read_pose_lines,
-)
+from neuv_slam.datasets.base import DatasetError
 from neuv_slam.datasets.frame import Intrinsics
-from neuv_slam.datasets.synthetic_scene import (
+from neuv_slam.datasets.synthetic.scene import (
     TEXTURE_KINDS,
     Box,
     Cylinder,
@@ -54,7 +48,6 @@ from neuv_slam.datasets.synthetic_scene import (
 __all__ = [
     "DEPTH_SCALE",
     "CameraPath",
-    "SyntheticDataset",
     "generate_scene",
     "make_scene",
     "scene_key",
@@ -349,68 +342,3 @@ def generate_scene(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final
-
-
-# ---- loader --------------------------------------------------------------------------------------
-
-
-@register_dataset("synthetic")
-class SyntheticDataset(RGBDDataset):
-    """The built-in scene of `cfg.synthetic`, generated into its cache folder on first use."""
-
-    requires_root = False  # the data lives in data.synthetic.cache_dir, data.root is unused
-    default_depth_scale = DEPTH_SCALE
-
-    def _open(self) -> None:
-        s = self.cfg.synthetic
-        self.root = generate_scene(
-            s.seed,
-            s.n_frames,
-            s.width,
-            s.height,
-            s.fov_deg,
-            s.depth_noise,
-            s.hole_fraction,
-            s.cache_dir,
-        )
-        path = self.root / "intrinsics.json"
-        try:
-            k = json.loads(path.read_text())
-            self._k = Intrinsics(
-                float(k["fx"]),
-                float(k["fy"]),
-                float(k["cx"]),
-                float(k["cy"]),
-                int(k["width"]),
-                int(k["height"]),
-            )
-        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            raise DatasetError(f"{path}: expected fx, fy, cx, cy, width, height: {e}") from e
-        self._poses = read_pose_lines(self.root / "poses.txt", expected=s.n_frames)
-
-    @property
-    def sequence(self) -> str:
-        return f"synthetic_seed{self.cfg.synthetic.seed}"
-
-    @property
-    def mesh_path(self) -> Path:
-        """The GT mesh (PLY, world metres) of the scene."""
-        return self.root / "mesh.ply"
-
-    @property
-    def has_gt(self) -> bool:
-        return True
-
-    def _raw_len(self) -> int:
-        return len(self._poses)
-
-    def _raw_intrinsics(self) -> tuple[Intrinsics, str]:
-        return self._k, str(self.root / "intrinsics.json")
-
-    def _read_images(self, raw_i: int) -> RawImages:
-        rgb_path = self.root / "rgb" / f"{raw_i:06d}.png"
-        depth_path = self.root / "depth" / f"{raw_i:06d}.png"
-        return RawImages.read(rgb_path, depth_path, self.depth_scale)
-
-    def _raw_pose(self, raw_i: int) -> np.ndarray | None:
-        return self._poses[raw_i]

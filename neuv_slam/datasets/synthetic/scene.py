@@ -1,6 +1,6 @@
 """What the built-in synthetic scene is made of: textures, analytic primitives and a ray caster.
 
-The layout is drawn in neuv_slam.datasets.synthetic; this module holds what it is made of. World
+The layout is drawn in neuv_slam.datasets.synthetic.generator; this module holds what it is made of. World
 frame: z up, floor at z = 0, room centred on the z axis; cameras use OpenCV axes
 (docs/conventions.md).
 Rendering intersects the analytic primitives exactly (one vectorised pass over the pixels per

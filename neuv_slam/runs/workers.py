@@ -1,4 +1,4 @@
-"""The tracker and mapper processes of the two-process mode (design: neuv_slam/slam/multiprocess.py).
+"""The tracker and mapper processes of the two-process mode (design: neuv_slam/runs/multiprocess.py).
 
 `child_main(role, body, threads, link, ...)` is each process's entry point; `track_loop` and
 `map_loop` are their bodies. Everything they exchange travels through a `Link`.
@@ -20,7 +20,7 @@ import torch
 
 from neuv_slam.config import Config
 from neuv_slam.datasets import make_dataset
-from neuv_slam.slam.checkpoint import load_checkpoint
+from neuv_slam.runs.folder import load_checkpoint
 from neuv_slam.slam.system import SlamSystem, initial_pose
 from neuv_slam.slam.tracker import predict_pose
 

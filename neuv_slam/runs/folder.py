@@ -1,4 +1,17 @@
-"""Checkpoints: written atomically, read without executing anything; a run folder read back.
+"""The run folder: every file name, metrics.json, the completion flag, checkpoints, a run read back.
+
+    config.yaml                          resolved config (+ git commit, command), written by the CLI
+    log.txt                              the run's log
+    traj_est.tum, traj_est.txt           estimate, TUM format and one 4x4 c2w per line
+    traj_gt.tum                          ground truth of the processed frames, where it exists
+    mesh.ply                             coloured marching-cubes mesh
+    checkpoint.pt                        everything needed to resume or re-render
+    metrics.json                         frames, ate, timing, memory (+ "complete": true once finished)
+    convergence.json                     the convergence experiment's points (eval.convergence_every_s)
+    plots/trajectory.png, plots/render_*.png
+
+The names are a user contract; every module reads them from here. A folder whose metrics.json lacks
+`"complete": true` is not a finished run.
 
 A checkpoint holds only tensors, numbers, strings, None, lists and dicts, and is read with
 `torch.load(weights_only=True)`, so a crafted file cannot run code on `--resume` (a pickle that
@@ -8,6 +21,7 @@ asks for any other object is refused with CheckpointError).
 from __future__ import annotations
 
 import io
+import json
 import os
 import pickle
 from dataclasses import dataclass
@@ -20,7 +34,73 @@ from neuv_slam.config import Config, load_config
 from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.slam.system import SlamSystem
 
-__all__ = ["CheckpointError", "RunState", "load_checkpoint", "load_run", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT",
+    "CONFIG",
+    "CONVERGENCE",
+    "LOG",
+    "MESH",
+    "METRICS",
+    "PLOTS",
+    "TRAJ_EST_TUM",
+    "TRAJ_EST_TXT",
+    "TRAJ_GT_TUM",
+    "CheckpointError",
+    "Interrupted",
+    "RunState",
+    "is_complete",
+    "load_checkpoint",
+    "load_run",
+    "merge_metrics",
+    "read_metrics",
+    "save_checkpoint",
+]
+
+CONFIG = "config.yaml"
+LOG = "log.txt"
+TRAJ_EST_TUM = "traj_est.tum"
+TRAJ_EST_TXT = "traj_est.txt"
+TRAJ_GT_TUM = "traj_gt.tum"
+MESH = "mesh.ply"
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.json"
+CONVERGENCE = "convergence.json"
+PLOTS = "plots"
+
+
+class Interrupted(RuntimeError):
+    """The run was stopped by SIGINT after writing its partial outputs and checkpoint."""
+
+
+def read_metrics(run_dir: Path) -> dict:
+    """The run folder's metrics.json ({} when there is none yet)."""
+    path = Path(run_dir) / METRICS
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
+def merge_metrics(run_dir: Path, update: dict) -> dict:
+    """Merge `update` into metrics.json key by key (other tools' keys are kept)."""
+    path = Path(run_dir) / METRICS
+    data = read_metrics(run_dir)
+    data.update(update)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
+    tmp.replace(path)
+    return data
+
+
+def is_complete(run_dir: Path) -> bool:
+    """Whether the run folder holds a finished run (metrics.json with "complete": true)."""
+    path = Path(run_dir) / METRICS
+    if not path.is_file():
+        return False
+    try:
+        return json.loads(path.read_text()).get("complete") is True
+    except json.JSONDecodeError:
+        return False
 
 
 class CheckpointError(ValueError):
@@ -77,13 +157,14 @@ class RunState:
 
 
 def load_run(run_dir: str | Path, device: str = "cpu") -> RunState:
+    """The run's config, map and poses from its checkpoint, on `device`."""
     run_dir = Path(run_dir)
-    ckpt = run_dir / "checkpoint.pt"
+    ckpt = run_dir / CHECKPOINT
     if not ckpt.is_file():
         raise FileNotFoundError(
-            f"{run_dir}: no checkpoint.pt (run with output.save_checkpoint=true)"
+            f"{run_dir}: no {CHECKPOINT} (run with output.save_checkpoint=true)"
         )
-    cfg = load_config(run_dir / "config.yaml")
+    cfg = load_config(run_dir / CONFIG)
     system = SlamSystem(cfg, device)
     system.load_state_dict(load_checkpoint(ckpt, device))
     est, _ = system.traj.arrays()

@@ -1,6 +1,6 @@
 """Running sweep jobs resumably: serially, on a local pool, or as Ray tasks.
 
-Jobs come from neuv_slam/eval/sweep_grid.py (re-exported here). Each job runs its SLAM command and
+Jobs come from neuv_slam/experiments/sweep_grid.py (re-exported here). Each job runs its SLAM command and
 then its evaluation as subprocesses, logs in `<output>/_logs/`.
 
 Resumption (see `run_state`): a folder whose `metrics.json` has `"complete": true` (written last
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from neuv_slam.eval.sweep_grid import (
+from neuv_slam.experiments.sweep_grid import (
     BUILTIN_GRIDS,
     EVAL_SCRIPT,
     SLAM_COMMAND,

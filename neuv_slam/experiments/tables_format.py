@@ -1,6 +1,6 @@
 """The table data model (metric, cell, table) and its Markdown / LaTeX rendering.
 
-Tables are built from run folders by neuv_slam/eval/tables.py. A cell prints as `mean` or
+Tables are built from run folders by neuv_slam/experiments/tables.py. A cell prints as `mean` or
 `mean ± std` (LaTeX `$\\pm$`), `-` when no run has the metric and `n/a` when it was evaluated but
 could not be computed; when several variants compete, the strictly best value as printed is bold.
 """

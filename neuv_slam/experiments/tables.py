@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import yaml
 
-from neuv_slam.eval.tables_format import Cell, MetricSpec, Table, to_latex, to_markdown
+from neuv_slam.experiments.tables_format import Cell, MetricSpec, Table, to_latex, to_markdown
 
 __all__ = [
     "IGNORED_KEYS",
