@@ -124,7 +124,7 @@ class FieldConfig:
 
 @dataclass
 class RenderConfig:
-    step_size: float = 0.1  # ray sampling step, fraction of the sparse voxel edge
+    step_size: float = 0.1  # ray sampling step, fraction of the voxel edge of each level
     truncation: float = 0.05  # SDF truncation distance, metres
     max_samples: int = 96  # samples per ray at most
     max_depth: float = 10.0  # far bound where depth is unknown, metres
@@ -159,7 +159,9 @@ class TrackingConfig:
     border: int = 20  # pixels ignored at each image border when sampling rays
     motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model
     outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored
-    early_stop: float = 1e-5  # stop when the loss improves by less than this (relative)
+    # stop when an iteration moves the pose by less than this in every se(3) coordinate
+    # (metres of translation, radians of rotation)
+    early_stop: float = 1e-5
     device: str | None = None  # tracker device (None = top-level device)
 
 

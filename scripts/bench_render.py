@@ -4,7 +4,7 @@ The 1x map is built from a few frames of the built-in synthetic scene (seed 0), 
 back-projected with the GT poses, Canny edge points first, as the mapper allocates. The 10x and 100x maps add
 9 and 99 copies of exactly the same voxels, 1 km apart, so the rays (random pixels of a frame of the
 original room) meet the same local structure and only the size of the hash tables and parameter tensors
-grows. One step = sample_rays + field_at_samples + render_rays + total_loss, then backward; the median of
+grows. One step = sample_rays + render_samples (field query, compositing) + total_loss, then backward; the median of
 ``--iters`` timed steps after ``--warmup`` is reported per map and ray count, with the time of each stage
 (sampling; field query, rendering and loss; backward), plus the per-ray cost ratio largest / smallest map
 (target <= 1.5) for the whole step and for each stage. The optimiser step the mapper takes after it
@@ -32,7 +32,7 @@ from neuv_slam.field.vdf import VoxelField, sdf_from_depth
 from neuv_slam.geometry import backproject_depth, pixel_rays, transform_points
 from neuv_slam.map import HashMV, edge_mask
 from neuv_slam.metrics.timing import cpu_model
-from neuv_slam.render import LossWeights, field_at_samples, render_rays, sample_rays, total_loss
+from neuv_slam.render import LossWeights, render_samples, sample_rays, total_loss
 from neuv_slam.slam.mapper import field_optimizers
 
 TILE_SPACING = 1000.0  # metres between copies: a multiple of every voxel edge, far beyond any ray
@@ -121,8 +121,7 @@ def one_step(m, field, optimizers, frame, k, n_rays: int, g: torch.Generator) ->
     start = time.perf_counter()
     s = sample_rays(m, rays_o, rays_d, near, t_gt + FAR_MARGIN, jitter=g)
     sampled = time.perf_counter()
-    sdf, col = field_at_samples(m, field, s)
-    out = render_rays(sdf, col, s.t, s.valid, TRUNCATION, s.delta)
+    out, sdf = render_samples(m, field, s, rays_o, rays_d, TRUNCATION)
     loss, _ = total_loss(
         out, sdf, s.t, s.valid, rgb[v, u][s.ray_index], t_gt[s.ray_index], TRUNCATION, LossWeights()
     )

@@ -14,16 +14,16 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from neuv_slam.runs.evaluate import build_parser, evaluate
+from neuv_slam.runs.evaluate import EvalOptions, build_parser, evaluate
 
-__all__ = ["build_parser", "evaluate", "main"]
+__all__ = ["EvalOptions", "build_parser", "evaluate", "main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     try:
-        out = evaluate(args.run_dir, args, argv=argv)
+        out = evaluate(args.run_dir, EvalOptions.from_args(args), argv=argv)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

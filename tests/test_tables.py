@@ -233,6 +233,11 @@ def _script(name: str):
     return module
 
 
+def _options(ev, argv: list[str]):
+    """scripts/eval_run.py's options from its command line (the run folder first)."""
+    return ev.EvalOptions.from_args(ev.build_parser().parse_args(argv))
+
+
 class FakeState:
     """Stands in for neuv_slam.runs.folder.RunState: renders frame i as 0.9 x its colour and
     its depth + 2 cm, where i is the frame whose estimated pose it is asked for."""
@@ -299,7 +304,7 @@ def test_eval_run_metrics_merge_and_feed_the_tables(synthetic_run):
         "--images",
         "1",
     ]
-    out = ev.evaluate(run, ev.build_parser().parse_args(argv), load_state=lambda d, device: state)
+    out = ev.evaluate(run, _options(ev, argv), load_state=lambda d, device: state)
     m = json.loads((run / "metrics.json").read_text())
     # Merged: the pipeline's keys are untouched, eval's are added, the eval marker comes last.
     assert m["complete"] is True and m["timing"] == {"fps": 2.0} and m["memory"] == {"x": 1}
@@ -350,13 +355,13 @@ def test_eval_run_culling_subdivides_large_faces(synthetic_run):
     run, ds, _, _ = synthetic_run
     ev = _script("eval_run")
     argv = [str(run), "--no-render", "--recon-points", "20000", "--cull", "frustum"]
-    coarse = ev.evaluate(run, ev.build_parser().parse_args([*argv, "--cull-max-edge", "0"]))
+    coarse = ev.evaluate(run, _options(ev, [*argv, "--cull-max-edge", "0"]))
     gt = np.stack([ds.gt_pose(i) for i in range(len(ds))])
     rec, _ = cull_mesh(trimesh.load(run / "mesh.ply", force="mesh"), gt, ds.intrinsics)
     ref, _ = cull_mesh(trimesh.load(ds.mesh_path, force="mesh"), gt, ds.intrinsics)
     direct = reconstruction_metrics(rec, ref, n_points=20000)
     assert coarse["reconstruction"]["acc_cm"] == direct["acc_cm"] > 5
-    fine = ev.evaluate(run, ev.build_parser().parse_args([*argv, "--cull-max-edge", "0.2"]))
+    fine = ev.evaluate(run, _options(ev, [*argv, "--cull-max-edge", "0.2"]))
     assert fine["reconstruction"]["acc_cm"] < 2.5
     assert "subdivided to edges <= 20 cm" in fine["reconstruction"]["protocol"]
 
@@ -378,7 +383,7 @@ def test_eval_run_pairs_dataset_ground_truth_when_traj_gt_is_missing(synthetic_r
     write_tum(run / "traj_est.tum", ds.timestamps + 0.5, est)
     ev = _script("eval_run")
     with pytest.raises(ValueError, match=r"pose 0 has timestamp 0\.500000"):
-        ev.evaluate(run, ev.build_parser().parse_args(argv[1:]))
+        ev.evaluate(run, _options(ev, argv[1:]))
 
 
 def test_plot_convergence_draws_the_rising_curve(tmp_path):

@@ -10,7 +10,7 @@ import torch
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.map import HashMV
 from neuv_slam.render.sampling import sample_rays
-from neuv_slam.render.volume import field_at_samples, first_crossing, render_rays, sdf_weights
+from neuv_slam.render.volume import first_crossing, render_rays, render_samples, sdf_weights
 
 F64 = torch.float64
 
@@ -251,13 +251,41 @@ def test_plane_depth_through_the_voxel_field(plane_maps, deg):
     ids = torch.arange(m.num_vertices)
     field.set_sdf(ids, ((m.vertex_positions(ids, F64) - ORIGIN) @ NORMAL).float())
     o, d, near, far = _plane_rays(basis, deg, 64, seed=deg + 2)
-    s = sample_rays(m, o.float(), d.float(), near.float(), far.float())
-    sdf, rgb = field_at_samples(m, field, s)
-    assert sdf.dtype == torch.float32 and rgb.shape == (*sdf.shape, 3)
-    out = render_rays(sdf, rgb, s.t, s.valid, 0.02, s.delta)
+    o, d = o.float().requires_grad_(True), d.float()
+    s = sample_rays(m, o.detach(), d, near.float(), far.float())
+    out, sdf = render_samples(m, field, s, o, d, 0.02)
+    assert sdf.dtype == torch.float32 and sdf.shape == s.t.shape
     assert float((out.depth.detach() - DIST).abs().max()) < 5e-3
     out.depth.sum().backward()
     assert field.sdf_raw.grad is not None and bool(torch.isfinite(field.sdf_raw.grad).all())
+    assert o.grad is not None and float(o.grad.abs().sum()) > 0  # gradients reach the rays
+
+
+@pytest.mark.parametrize("band", [None, 0.02])
+def test_render_samples_equals_the_field_queried_everywhere(plane_maps, band):
+    """render_samples against its reference: every valid sample queried at o + t d, then render_rays.
+    With a band it decodes colour only near the first crossing; skipping the rest changes nothing."""
+    m, basis = plane_maps[True]
+    field = VoxelField(activation="post")
+    field.ensure_capacity(m.num_vertices)
+    ids = torch.arange(m.num_vertices)
+    field.set_sdf(ids, ((m.vertex_positions(ids, F64) - ORIGIN) @ NORMAL).float())
+    o, d, near, far = _plane_rays(basis, 30, 64, seed=7)
+    o, d = o.float(), d.float()
+    s = sample_rays(m, o, d, near.float(), far.float())
+    out, sdf = render_samples(m, field, s, o, d, 0.02, band)
+
+    v = s.valid
+    points = o[s.ray_index][:, None] + s.t[..., None] * d[s.ray_index][:, None]
+    vid = m.voxel_vertex_ids(s.level[v], s.voxel_id[v])
+    uvw = m.local_coords(points[v], s.level[v], s.voxel_id[v])
+    ref_sdf = torch.zeros_like(s.t).index_put((v,), field.query_sdf(vid, uvw))
+    ref_rgb = torch.zeros(*s.t.shape, 3).index_put((v,), field.query_color(vid, uvw))
+    ref = render_rays(ref_sdf, ref_rgb, s.t, v, 0.02, s.delta, surface_band=band)
+    torch.testing.assert_close(sdf, ref_sdf)
+    torch.testing.assert_close(out.depth, ref.depth)
+    torch.testing.assert_close(out.color, ref.color)
+    assert torch.equal(out.ok, ref.ok)
 
 
 def test_bad_input_raises():

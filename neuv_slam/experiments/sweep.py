@@ -18,7 +18,6 @@ the results), and the repository must be installed on every node.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import subprocess
@@ -47,6 +46,7 @@ from neuv_slam.experiments.sweep_grid import (
     slug,
     validate_grid,
 )
+from neuv_slam.runs.folder import METRICS, read_metrics
 
 __all__ = [
     "BUILTIN_GRIDS",
@@ -92,10 +92,10 @@ class JobResult:
 
 def _read_metrics(out_dir: Path) -> dict | None:
     try:
-        data = json.loads((out_dir / "metrics.json").read_text())
+        data = read_metrics(out_dir)
     except (OSError, ValueError):
         return None
-    return data if isinstance(data, dict) else None
+    return data if isinstance(data, dict) and data else None
 
 
 def run_state(out_dir: str | Path, *, need_eval: bool = True) -> RunState:
@@ -166,9 +166,7 @@ def execute_job(job: Job, runner: Runner = subprocess_runner) -> JobResult:
                 result.message = f"run exited with code {rc} (log {log}): {_tail(log)}"
                 return result
             if run_state(job.out_dir, need_eval=False) != "done":
-                result.message = (
-                    f'run exited 0 but {job.out_dir / "metrics.json"} lacks "complete": true'
-                )
+                result.message = f'run exited 0 but {job.out_dir / METRICS} lacks "complete": true'
                 return result
             result.status = "ran"
         if job.eval_argv is not None:

@@ -180,11 +180,7 @@ def slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._=-]+", "_", text).strip("_") or "_"
 
 
-def grid_from_dict(data: dict, source: str, name: str) -> Grid:
-    """Validate a grid mapping (see the module docstring); `source` names it in errors."""
-    if not isinstance(data, dict):
-        raise GridError(f"{source}: a grid must be a mapping, got {type(data).__name__}")
-    _check_keys(data, ("name", "configs", "seeds", "set", "variants", "axes"), source)
+def _scenes(data: dict, source: str) -> list[SceneSpec]:
     scenes = []
     for i, entry in enumerate(data.get("configs") or []):
         where = f"{source}: configs[{i}]"
@@ -197,9 +193,11 @@ def grid_from_dict(data: dict, source: str, name: str) -> Grid:
             scenes.append(SceneSpec(entry["config"], _overrides(entry.get("set"), where)))
         else:
             raise GridError(f"{where}: expected a config path or {{config: PATH, set: {{...}}}}")
-    seeds = data.get("seeds", [0])
-    if not (isinstance(seeds, list) and seeds and all(type(s) is int for s in seeds)):
-        raise GridError(f"{source}: seeds must be a non-empty list of integers, got {seeds!r}")
+    return scenes
+
+
+def _variants(data: dict, source: str) -> list[Variant]:
+    """The named variants, each combined with every point of the axes' product (if any)."""
     variants: list[Variant] = []
     for i, entry in enumerate(data.get("variants") or []):
         where = f"{source}: variants[{i}]"
@@ -211,27 +209,36 @@ def grid_from_dict(data: dict, source: str, name: str) -> Grid:
     if not isinstance(axes, dict) or not all(isinstance(v, list) and v for v in axes.values()):
         raise GridError(f"{source}: axes must map each config key to a non-empty list of values")
     _overrides({k: v[0] for k, v in axes.items()}, f"{source}: axes")
-    if axes:
-        keys = list(axes)
-        product = [
-            Variant(
-                ",".join(
-                    f"{k.rpartition('.')[2]}={format_value(v)}"
-                    for k, v in zip(keys, values, strict=True)
-                ),
-                tuple(zip(keys, values, strict=True)),
-            )
-            for values in itertools.product(*(axes[k] for k in keys))
-        ]
-        variants = (
-            [
-                Variant(f"{a.name},{b.name}", a.overrides + b.overrides)
-                for a in variants
-                for b in product
-            ]
-            if variants
-            else product
+    if not axes:
+        return variants
+    keys = list(axes)
+    product = [
+        Variant(
+            ",".join(
+                f"{k.rpartition('.')[2]}={format_value(v)}"
+                for k, v in zip(keys, values, strict=True)
+            ),
+            tuple(zip(keys, values, strict=True)),
         )
+        for values in itertools.product(*(axes[k] for k in keys))
+    ]
+    if not variants:
+        return product
+    return [
+        Variant(f"{a.name},{b.name}", a.overrides + b.overrides) for a in variants for b in product
+    ]
+
+
+def grid_from_dict(data: dict, source: str, name: str) -> Grid:
+    """Validate a grid mapping (see the module docstring); `source` names it in errors."""
+    if not isinstance(data, dict):
+        raise GridError(f"{source}: a grid must be a mapping, got {type(data).__name__}")
+    _check_keys(data, ("name", "configs", "seeds", "set", "variants", "axes"), source)
+    scenes = _scenes(data, source)
+    seeds = data.get("seeds", [0])
+    if not (isinstance(seeds, list) and seeds and all(type(s) is int for s in seeds)):
+        raise GridError(f"{source}: seeds must be a non-empty list of integers, got {seeds!r}")
+    variants = _variants(data, source)
     slugs = [slug(v.name) for v in variants]
     dupes = sorted({s for s in slugs if slugs.count(s) > 1})
     if dupes:
@@ -280,6 +287,15 @@ def _sets(grid: Grid, scene: SceneSpec, variant: Variant) -> list[str]:
     return [f"{k}={format_value(v)}" for k, v in grid.common + scene.overrides + variant.overrides]
 
 
+def _thread_env(threads_per_job: int | None) -> tuple[tuple[str, str], ...]:
+    if threads_per_job is None:
+        return ()
+    if threads_per_job < 1:
+        raise GridError(f"threads_per_job must be >= 1, got {threads_per_job}")
+    n = str(threads_per_job)
+    return (("OMP_NUM_THREADS", n), ("MKL_NUM_THREADS", n))
+
+
 def expand_grid(
     grid: Grid,
     output: str | Path,
@@ -302,12 +318,7 @@ def expand_grid(
             f"grid {grid.name!r} has no configs (give them in the grid or with --configs)"
         )
     output = Path(output)
-    env = ()
-    if threads_per_job is not None:
-        if threads_per_job < 1:
-            raise GridError(f"threads_per_job must be >= 1, got {threads_per_job}")
-        n = str(threads_per_job)
-        env = (("OMP_NUM_THREADS", n), ("MKL_NUM_THREADS", n))
+    env = _thread_env(threads_per_job)
     variants = grid.variants or (Variant(""),)
     labels = [scene_label(s.config) for s in grid.scenes]
     dupes = sorted({label for label in labels if labels.count(label) > 1})

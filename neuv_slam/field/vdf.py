@@ -15,6 +15,8 @@ decoding the interpolated feature with a small MLP. Geometry has no network.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Literal
 
 import torch
@@ -107,6 +109,20 @@ class VoxelField(nn.Module):
     @property
     def capacity(self) -> int:
         return self.sdf_raw.shape[0]
+
+    @contextmanager
+    def frozen(self) -> Iterator[None]:
+        """No gradient reaches the field's parameters inside (tracking optimises the pose alone, and
+        skips the parameters' backward work); each gets its own setting back afterwards."""
+        params = list(self.parameters())
+        before = [p.requires_grad for p in params]
+        for p in params:
+            p.requires_grad_(False)
+        try:
+            yield
+        finally:
+            for p, was in zip(params, before, strict=True):
+                p.requires_grad_(was)
 
     def ensure_capacity(
         self, num_vertices: int, optimizer: torch.optim.Optimizer | None = None

@@ -178,6 +178,33 @@ def _occupied_blocks(hmv: HashMV, block_voxels: int) -> torch.Tensor:
     return unpack_keys(torch.unique(pack_keys(torch.cat([sblock, dblock])))).cpu()
 
 
+def _block_mesh(
+    hmv: HashMV, field: VoxelField, bk: torch.Tensor, block_voxels: int, n_dense: int, colour: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """Marching cubes in one block: vertices (V, 3) in global lattice units, faces (F, 3) and
+    colours (V, 3) (None without colour), or None where the block holds no zero crossing."""
+    side = 2 * block_voxels * n_dense  # lattice cells per block edge
+    grids = _block_grids(hmv, bk, block_voxels)
+    cells = _cell_mask(grids, n_dense)
+    need = np.argwhere(_dilate_to_points(cells))
+    q = torch.from_numpy(need).to(hmv.device, torch.float64)
+    sdf = _query(hmv, field, _owner(grids, q, n_dense), "sdf")
+    sdf[np.abs(sdf) < _ISO_NUDGE] = _ISO_NUDGE
+    vol = np.ones((side + 1,) * 3)
+    vol[need[:, 0], need[:, 1], need[:, 2]] = sdf
+    if not _has_crossing(vol, cells):
+        return None
+    mask = np.zeros_like(vol, dtype=bool)
+    mask[1:, 1:, 1:] = cells
+    v, f, _, _ = marching_cubes(vol, 0.0, mask=mask)
+    v_global = _refine_on_edges(v, vol, (bk * side).numpy())
+    rgb = None
+    if colour:
+        q = torch.from_numpy(v_global - (bk * side).numpy()).to(hmv.device)
+        rgb = _query(hmv, field, _owner(grids, q, n_dense), "rgb")
+    return v_global, f, rgb
+
+
 def extract_mesh(
     hmv: HashMV,
     field: VoxelField,
@@ -207,31 +234,18 @@ def extract_mesh(
         raise ValueError(
             f"extract_mesh: field holds {field.capacity} vertices, map has {hmv.num_vertices}"
         )
-    side = 2 * block_voxels * n_dense  # lattice cells per block edge
     verts, faces, colors = [], [], []
     count = 0
     with torch.no_grad():
         for bk in _occupied_blocks(hmv, block_voxels):
-            grids = _block_grids(hmv, bk, block_voxels)
-            cells = _cell_mask(grids, n_dense)
-            need = np.argwhere(_dilate_to_points(cells))
-            q = torch.from_numpy(need).to(hmv.device, torch.float64)
-            sdf = _query(hmv, field, _owner(grids, q, n_dense), "sdf")
-            sdf[np.abs(sdf) < _ISO_NUDGE] = _ISO_NUDGE
-            vol = np.ones((side + 1,) * 3)
-            vol[need[:, 0], need[:, 1], need[:, 2]] = sdf
-            if not _has_crossing(vol, cells):
+            piece = _block_mesh(hmv, field, bk, block_voxels, n_dense, with_color)
+            if piece is None:
                 continue
-            mask = np.zeros_like(vol, dtype=bool)
-            mask[1:, 1:, 1:] = cells
-            v, f, _, _ = marching_cubes(vol, 0.0, mask=mask)
-            v_global = _refine_on_edges(v, vol, (bk * side).numpy())
-            if with_color:
-                q = torch.from_numpy(v_global - (bk * side).numpy()).to(hmv.device)
-                colors.append(_query(hmv, field, _owner(grids, q, n_dense), "rgb"))
+            v_global, f, rgb = piece
+            colors.append(rgb)
             verts.append(v_global * h)
             faces.append(f + count)
-            count += v.shape[0]
+            count += v_global.shape[0]
     if not verts:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     mesh = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)

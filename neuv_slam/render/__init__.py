@@ -13,9 +13,9 @@ from neuv_slam.render.raycast import LatticeSegments, lattice_segments, pack_val
 from neuv_slam.render.sampling import RayIntervals, RaySamples, ray_intervals, sample_rays
 from neuv_slam.render.volume import (
     RenderOut,
-    field_at_samples,
     first_crossing,
     render_rays,
+    render_samples,
     sdf_weights,
 )
 
@@ -28,13 +28,13 @@ __all__ = [
     "color_l1",
     "color_mse",
     "depth_l1",
-    "field_at_samples",
     "first_crossing",
     "free_space_loss",
     "lattice_segments",
     "pack_valid",
     "ray_intervals",
     "render_rays",
+    "render_samples",
     "sample_rays",
     "sdf_loss",
     "sdf_weights",

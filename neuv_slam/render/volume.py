@@ -40,9 +40,9 @@ __all__ = [
     "RenderOut",
     "SampleMap",
     "corner_ids",
-    "field_at_samples",
     "first_crossing",
     "render_rays",
+    "render_samples",
     "sdf_weights",
 ]
 
@@ -64,7 +64,7 @@ class RenderOut(NamedTuple):
 
 
 class SampleMap(Protocol):
-    """What ``field_at_samples`` needs from the voxel map (``neuv_slam.map.HashMV`` provides it)."""
+    """What ``render_samples`` needs from the voxel map (``neuv_slam.map.HashMV`` provides it)."""
 
     def voxel_vertex_ids(self, level: torch.Tensor, voxel_id: torch.Tensor) -> torch.Tensor: ...
 
@@ -78,14 +78,18 @@ class SampleMap(Protocol):
 
 
 class FieldQuery(Protocol):
-    """What ``field_at_samples`` needs from the field (``neuv_slam.field.VoxelField`` provides it)."""
+    """What ``render_samples`` needs from the field (``neuv_slam.field.VoxelField`` provides it)."""
 
     @property
     def records_sparse(self) -> bool: ...
 
-    def query(
+    def query_sdf(
         self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+    ) -> torch.Tensor: ...
+
+    def query_color(
+        self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor: ...
 
 
 def corner_ids(
@@ -100,24 +104,6 @@ def corner_ids(
         rows, ids = hmv.voxel_vertex_rows(level, voxel_id)
         return ids, rows
     return hmv.voxel_vertex_ids(level, voxel_id), None
-
-
-def field_at_samples(
-    hmv: SampleMap, field: FieldQuery, samples: RaySamples
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """SDF and colour of the field at the valid samples, in the samples' padded layout.
-
-    Returns sdf (R', S) metres and rgb (R', S, 3), 0 on padding; differentiable to the field's parameters
-    and, through ``samples.points``, to the rays.
-    """
-    v = samples.valid
-    level, vid = samples.level[v], samples.voxel_id[v]
-    ids, rows = corner_ids(hmv, field, level, vid)
-    uvw = hmv.local_coords(samples.points[v], level, vid)
-    s, c = field.query(ids, uvw, rows)
-    sdf = s.new_zeros(v.shape).index_put((v,), s)
-    rgb = c.new_zeros((*v.shape, 3)).index_put((v,), c)
-    return sdf, rgb
 
 
 def sdf_weights(sdf: torch.Tensor, truncation: float) -> torch.Tensor:
@@ -264,3 +250,59 @@ def render_rays(
     color = torch.where(ok[:, None], color, torch.zeros_like(color))
     weights = torch.where(used, sdf_weights(sdf, truncation) * quad, torch.zeros_like(sdf))
     return RenderOut(depth, color, weights, weights.sum(dim=1), ok)
+
+
+def render_samples(
+    hmv: SampleMap,
+    field: FieldQuery,
+    samples: RaySamples,
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    truncation: float,
+    surface_band: float | None = None,
+) -> tuple[RenderOut, torch.Tensor]:
+    """The rendering of a ray batch from its samples: the field queried at each valid sample, then
+    ``render_rays``. This is the one path tracking, mapping and image rendering take.
+
+    samples: ``sample_rays``' result for these rays (computed without gradients); rays_o, rays_d:
+    (R, 3) world metres and unit directions of the whole batch: the sample points are recomputed as
+    ``o + t d`` from them so that gradients reach the rays (the pose). truncation: the weights' width
+    st in metres; surface_band: metres around the first crossing (see the module docstring) or None.
+    With a band, colour is decoded only for samples that can carry weight (inside the band around
+    the first crossing, or on rays without one): the others weigh 0, and skipping them removes most
+    of the decoder's cost. Returns (RenderOut, sdf (R', S) metres, 0 on padding).
+    """
+    kept, valid, t = samples.ray_index, samples.valid, samples.t
+    o = rays_o[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
+    d = rays_d[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
+    points = o + t[valid][:, None] * d
+    level, vid = samples.level[valid], samples.voxel_id[valid]
+    ids, rows = corner_ids(hmv, field, level, vid)
+    uvw = hmv.local_coords(points, level, vid)
+    sdf = t.new_zeros(t.shape).index_put((valid,), field.query_sdf(ids, uvw, rows))
+    colour, crossing = valid, None
+    if surface_band is not None:
+        crossing = first_crossing(sdf, t, valid)  # render_rays' band needs it too
+        t_cross, found = crossing
+        half = 0.5 * samples.delta
+        # Inclusive edges: a superset of render_rays' band (whose edge samples weigh 0). Keep it
+        # so: the decoder's batch size changes float rounding and with it the trajectories.
+        near_band = (t + half >= (t_cross - surface_band)[:, None]) & (
+            t - half <= (t_cross + surface_band)[:, None]
+        )
+        colour = valid & (near_band | ~found[:, None])
+    pick = colour[valid]
+    rgb_valid = t.new_zeros(pick.shape[0], 3)
+    rgb_valid[pick] = field.query_color(ids[pick], uvw[pick], rows)
+    rgb = t.new_zeros(*t.shape, 3).index_put((valid,), rgb_valid)
+    out = render_rays(
+        sdf,
+        rgb,
+        t,
+        valid,
+        truncation,
+        delta=samples.delta,
+        surface_band=surface_band,
+        crossing=crossing,
+    )
+    return out, sdf

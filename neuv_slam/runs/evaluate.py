@@ -23,6 +23,7 @@ in the run's config (data.root, eval.gt_mesh) are relative to the current direct
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -32,15 +33,24 @@ import numpy as np
 
 from neuv_slam.datasets import RGBDDataset
 from neuv_slam.metrics.trajectory import ate, rpe
-from neuv_slam.runs.folder import merge_metrics
-from neuv_slam.runs.inputs import RunInputs, dataset_frames, ground_truth, read_estimate
+from neuv_slam.runs.folder import CHECKPOINT, CONFIG, MESH, merge_metrics
+from neuv_slam.runs.inputs import (
+    EvalOptions,
+    RunInputs,
+    dataset_frames,
+    ground_truth,
+    read_estimate,
+)
 from neuv_slam.runs.render_eval import eval_rendering
 
-__all__ = ["build_parser", "eval_reconstruction", "eval_trajectory", "evaluate"]
+__all__ = ["EvalOptions", "build_parser", "eval_reconstruction", "eval_trajectory", "evaluate"]
+
+
+_D = EvalOptions()  # the parser's defaults are the options' own
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The options of scripts/eval_run.py, which ``evaluate`` and the blocks below read."""
+    """The options of scripts/eval_run.py (RUN_DIR, then EvalOptions' fields)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     p.add_argument(
@@ -53,27 +63,33 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="PSNR/SSIM/MS-SSIM/LPIPS only over pixels with valid input depth",
     )
-    p.add_argument("--images", type=int, default=8, help="comparison pictures saved (-1 = all)")
-    p.add_argument("--align", choices=["rigid", "none"], default="rigid", help="ATE alignment")
+    p.add_argument(
+        "--images", type=int, default=_D.images, help="comparison pictures saved (-1 = all)"
+    )
+    p.add_argument("--align", choices=["rigid", "none"], default=_D.align, help="ATE alignment")
     p.add_argument(
         "--cull",
         choices=["frustum_depth", "frustum", "none"],
-        default="frustum_depth",
+        default=_D.cull,
         help="mesh culling to the observed part (frustum_depth: frusta + depth test, frustum: "
         "NICE-SLAM's frusta only)",
     )
     p.add_argument("--no-cull-gt", action="store_true", help="the GT mesh is culled already")
-    p.add_argument("--cull-stride", type=int, default=1, help="use every n-th camera for culling")
+    p.add_argument(
+        "--cull-stride", type=int, default=_D.cull_stride, help="use every n-th camera for culling"
+    )
     p.add_argument(
         "--cull-max-edge",
         type=float,
-        default=0.05,
+        default=_D.cull_max_edge,
         help="subdivide faces to edges <= this (metres) before culling (0 = off)",
     )
     p.add_argument("--icp", action="store_true", help="ICP-align the reconstruction to the GT mesh")
-    p.add_argument("--recon-points", type=int, default=200_000, help="points sampled per mesh")
+    p.add_argument(
+        "--recon-points", type=int, default=_D.recon_points, help="points sampled per mesh"
+    )
     p.add_argument("--no-render", action="store_true", help="skip the rendering metrics")
-    p.add_argument("--device", default="cpu", help="device the map is loaded on for rendering")
+    p.add_argument("--device", default=_D.device, help="device the map is loaded on for rendering")
     return p
 
 
@@ -106,7 +122,7 @@ class _Depths(Sequence):
 def eval_reconstruction(
     run_dir: Path,
     inputs: RunInputs,
-    args: argparse.Namespace,
+    options: EvalOptions,
     stamps: np.ndarray,
     est: np.ndarray,
     gt: np.ndarray | None,
@@ -117,45 +133,45 @@ def eval_reconstruction(
 
     from neuv_slam.metrics.reconstruction import cull_mesh, reconstruction_metrics
 
-    gt_mesh_path = args.gt_mesh or inputs.cfg.eval.gt_mesh
+    gt_mesh_path = options.gt_mesh or inputs.cfg.eval.gt_mesh
     if not gt_mesh_path:
         if inputs.cfg.data.dataset != "synthetic":  # the one dataset that ships its GT mesh
             return None
         gt_mesh_path = inputs.dataset.mesh_path
-    if not args.gt_mesh and not Path(gt_mesh_path).is_file():
+    if not options.gt_mesh and not Path(gt_mesh_path).is_file():
         # The config's default GT mesh location (e.g. Replica's culled meshes) is not there: the run
         # is still evaluated, without reconstruction metrics, and says why.
         return {"unavailable": f"GT mesh not found: {gt_mesh_path} (give --gt-mesh)"}
-    for path in (run_dir / "mesh.ply", Path(gt_mesh_path)):
+    for path in (run_dir / MESH, Path(gt_mesh_path)):
         if not path.is_file():
             raise ValueError(f"reconstruction: mesh not found: {path}")
-    rec = trimesh.load(run_dir / "mesh.ply", force="mesh")
+    rec = trimesh.load(run_dir / MESH, force="mesh")
     gt_mesh = trimesh.load(gt_mesh_path, force="mesh")
     # Culling uses the GT cameras where they exist (NICE-SLAM), else the estimate.
     poses = gt if gt is not None and np.isfinite(gt).all(axis=(1, 2)).any() else est
-    info: dict[str, Any] = {"gt_mesh": str(gt_mesh_path), "cull": args.cull}
-    if args.cull != "none":
+    info: dict[str, Any] = {"gt_mesh": str(gt_mesh_path), "cull": options.cull}
+    if options.cull != "none":
         depths = None
-        if args.cull == "frustum_depth":
+        if options.cull == "frustum_depth":
             depths = _Depths(inputs.dataset, dataset_frames(run_dir, stamps, inputs.dataset))
-        kw = {"depths": depths, "mode": args.cull, "stride": args.cull_stride}
+        kw = {"depths": depths, "mode": options.cull, "stride": options.cull_stride}
         intr = inputs.dataset.intrinsics
-        rec, info["cull_rec"] = cull_mesh(_fine(rec, args.cull_max_edge), poses, intr, **kw)
-        if not args.no_cull_gt:
-            gt_mesh = _fine(gt_mesh, args.cull_max_edge)
+        rec, info["cull_rec"] = cull_mesh(_fine(rec, options.cull_max_edge), poses, intr, **kw)
+        if not options.no_cull_gt:
+            gt_mesh = _fine(gt_mesh, options.cull_max_edge)
             gt_mesh, info["cull_gt"] = cull_mesh(gt_mesh, poses, intr, **kw)
         info["cull_poses"] = "ground truth" if poses is gt else "estimated"
-        info["cull_max_edge"] = args.cull_max_edge
+        info["cull_max_edge"] = options.cull_max_edge
     out = reconstruction_metrics(
-        rec, gt_mesh, n_points=args.recon_points, align="icp" if args.icp else "none"
+        rec, gt_mesh, n_points=options.recon_points, align="icp" if options.icp else "none"
     )
     culled = (
         "no culling"
-        if args.cull == "none"
-        else f"reconstruction{'' if args.no_cull_gt else ' and GT'} culled ({args.cull}, "
+        if options.cull == "none"
+        else f"reconstruction{'' if options.no_cull_gt else ' and GT'} culled ({options.cull}, "
         f"{info['cull_poses']} poses, faces first subdivided to edges <= "
-        f"{args.cull_max_edge * 100:g} cm)"
-        + ("; GT mesh culled beforehand" if args.no_cull_gt else "")
+        f"{options.cull_max_edge * 100:g} cm)"
+        + ("; GT mesh culled beforehand" if options.no_cull_gt else "")
     )
     out["protocol"] = f"{culled}; {out['protocol']}"
     return {**out, **info}
@@ -183,35 +199,35 @@ def _default_load_state(run_dir: Path, device: str):
 
 def evaluate(
     run_dir: Path,
-    args: argparse.Namespace,
+    options: EvalOptions,
     load_state: Callable = _default_load_state,
     argv: Sequence[str] | None = None,
 ) -> dict:
     """Compute every metric of the run and merge them into RUN_DIR/metrics.json; returns them.
 
-    argv: the command-line arguments args were parsed from, recorded as the command that reproduces
-    the evaluation (None for a call from Python: then the parsed options are recorded instead).
+    argv: the command-line arguments the options were parsed from, recorded as the command that
+    reproduces the evaluation (None for a call from Python: the options are recorded in any case).
     """
-    if not (run_dir / "config.yaml").is_file():
-        raise ValueError(f"{run_dir}: not a run folder (no config.yaml)")
+    if not (run_dir / CONFIG).is_file():
+        raise ValueError(f"{run_dir}: not a run folder (no {CONFIG})")
     inputs = RunInputs(run_dir)
     start = time.perf_counter()
     out: dict[str, Any] = {}
     stamps, est = read_estimate(run_dir)
-    out["ate"], rel, gt = eval_trajectory(run_dir, inputs, args.align, stamps, est)
+    out["ate"], rel, gt = eval_trajectory(run_dir, inputs, options.align, stamps, est)
     if rel is not None:
         out["rpe"] = rel
-    recon = eval_reconstruction(run_dir, inputs, args, stamps, est, gt)
+    recon = eval_reconstruction(run_dir, inputs, options, stamps, est, gt)
     if recon is not None:
         out["reconstruction"] = recon
-    if not args.no_render:
-        if not (run_dir / "checkpoint.pt").is_file():
-            out["rendering"] = {"available": False, "reason": "no checkpoint.pt in the run folder"}
+    if not options.no_render:
+        if not (run_dir / CHECKPOINT).is_file():
+            out["rendering"] = {"available": False, "reason": f"no {CHECKPOINT} in the run folder"}
         else:
-            out["rendering"] = eval_rendering(run_dir, inputs, args, stamps, est, load_state)
+            out["rendering"] = eval_rendering(run_dir, inputs, options, stamps, est, load_state)
     out["eval"] = {  # the command as one would retype it, whoever called evaluate
         "command": None if argv is None else " ".join(["scripts/eval_run.py", *argv]),
-        "options": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "options": dataclasses.asdict(options),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "seconds": time.perf_counter() - start,
         "complete": True,

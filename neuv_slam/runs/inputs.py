@@ -7,7 +7,10 @@ Poses are paired by timestamp: `traj_est.txt` holds the poses and `traj_est.tum`
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
@@ -17,6 +20,7 @@ from neuv_slam.metrics.trajectory import read_matrices, read_tum
 
 __all__ = [
     "TIMESTAMP_TOL",
+    "EvalOptions",
     "RunInputs",
     "dataset_frames",
     "ground_truth",
@@ -25,6 +29,34 @@ __all__ = [
 ]
 
 TIMESTAMP_TOL = 1e-4  # seconds; trajectories are written with 6 decimals
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """How a run is evaluated: the options of scripts/eval_run.py, whose --help explains each
+    (neuv_slam.runs.evaluate.build_parser); the defaults are the paper's protocol."""
+
+    gt_mesh: str | None = None  # GT mesh (PLY); None: eval.gt_mesh, else the dataset's mesh
+    every: int | None = None  # render every k-th frame; None: eval.render_every
+    no_keyframes: bool = False  # leave keyframes out of rendering
+    mask_invalid_depth: bool = False  # image metrics only over pixels with valid input depth
+    images: int = 8  # comparison pictures saved (-1 = all)
+    align: Literal["rigid", "none"] = "rigid"  # ATE alignment
+    cull: Literal["frustum_depth", "frustum", "none"] = "frustum_depth"
+    no_cull_gt: bool = False  # the GT mesh is culled already
+    cull_stride: int = 1  # every n-th camera used for culling
+    cull_max_edge: float = (
+        0.05  # metres; faces subdivided to edges <= this before culling (0 = off)
+    )
+    icp: bool = False  # ICP-align the reconstruction to the GT mesh
+    recon_points: int = 200_000  # points sampled per mesh
+    no_render: bool = False  # skip the rendering metrics
+    device: str = "cpu"  # device the map is loaded on for rendering
+
+    @classmethod
+    def from_args(cls, args: Any) -> EvalOptions:
+        """From parsed command-line options (attributes named as the fields; others ignored)."""
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
 
 
 class RunInputs:

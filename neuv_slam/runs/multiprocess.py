@@ -237,6 +237,48 @@ def _join(procs: dict) -> None:
             p.join(timeout=_GRACE_S)
 
 
+def _processes(ctx, link: Link, cfg: Config, checkpoint: str | None) -> dict:
+    """The tracker and mapper processes (not started), with their share of the thread budget."""
+    tracker_dev = cfg.tracking.device or cfg.device
+    mapper_dev = cfg.mapping.device or cfg.device
+    tracker_threads, mapper_threads = split_threads(torch.get_num_threads())
+    log.info(
+        "multiprocess: tracker on %s (%d threads), mapper on %s (%d threads), max_lag %d",
+        tracker_dev,
+        tracker_threads,
+        mapper_dev,
+        mapper_threads,
+        cfg.slam.max_lag,
+    )
+    return {
+        "tracker": ctx.Process(
+            target=child_main,
+            args=("tracker", track_loop, tracker_threads, link, cfg, tracker_dev),
+            name="neuv_slam-tracker",
+        ),
+        "mapper": ctx.Process(
+            target=child_main,
+            args=("mapper", map_loop, mapper_threads, link, cfg, mapper_dev, checkpoint),
+            name="neuv_slam-mapper",
+        ),
+    }
+
+
+def _sync_metrics(cfg: Config, tracked: list[dict]) -> dict:
+    lags = [t["lag"] for t in tracked]
+    return {
+        "policy": "frame i is tracked against a map holding every frame up to "
+        "i - max_lag; lag = i - last frame the mapper had finished",
+        "max_lag": cfg.slam.max_lag,
+        "lag_max": max(lags, default=None),
+        "lag_mean": sum(lags) / len(lags) if lags else None,
+        "frames": [t["index"] for t in tracked],
+        "lags": lags,
+        "map_versions": [t["version"] for t in tracked],
+        "map_vertices": [t["vertices"] for t in tracked],
+    }
+
+
 def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool) -> dict:
     """Run the sequence with a tracker and a mapper process (module docstring); write `out_dir`.
 
@@ -260,29 +302,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
         abort=ctx.Event(),
         parent_pid=os.getpid(),
     )
-    tracker_dev = cfg.tracking.device or cfg.device
-    mapper_dev = cfg.mapping.device or cfg.device
-    tracker_threads, mapper_threads = split_threads(torch.get_num_threads())
-    procs = {
-        "tracker": ctx.Process(
-            target=child_main,
-            args=("tracker", track_loop, tracker_threads, link, cfg, tracker_dev),
-            name="neuv_slam-tracker",
-        ),
-        "mapper": ctx.Process(
-            target=child_main,
-            args=("mapper", map_loop, mapper_threads, link, cfg, mapper_dev, checkpoint),
-            name="neuv_slam-mapper",
-        ),
-    }
-    log.info(
-        "multiprocess: tracker on %s (%d threads), mapper on %s (%d threads), max_lag %d",
-        tracker_dev,
-        tracker_threads,
-        mapper_dev,
-        mapper_threads,
-        cfg.slam.max_lag,
-    )
+    procs = _processes(ctx, link, cfg, checkpoint)
     t0 = time.perf_counter()
     sup = _Supervisor(procs, link, len(dataset), initial, cfg.name)
     try:
@@ -295,9 +315,9 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     finally:
         sup.close()
         _join(procs)
-    state = load_checkpoint(result["state"], mapper_dev)
+    mapper_dev = cfg.mapping.device or cfg.device
     system = SlamSystem(cfg, mapper_dev)
-    system.load_state_dict(state)
+    system.load_state_dict(load_checkpoint(result["state"], mapper_dev))
     interrupted = system.frames_done < len(dataset)
     if interrupted and not link.stop.is_set():
         raise ProcessFailed(
@@ -306,23 +326,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     if not interrupted:
         system.finish()
     wall_s = result["wall_before"] + time.perf_counter() - t0
-    lags = [t["lag"] for t in sup.tracked]
-    merge_metrics(
-        out_dir,
-        {
-            "sync": {
-                "policy": "frame i is tracked against a map holding every frame up to "
-                "i - max_lag; lag = i - last frame the mapper had finished",
-                "max_lag": cfg.slam.max_lag,
-                "lag_max": max(lags, default=None),
-                "lag_mean": sum(lags) / len(lags) if lags else None,
-                "frames": [t["index"] for t in sup.tracked],
-                "lags": lags,
-                "map_versions": [t["version"] for t in sup.tracked],
-                "map_vertices": [t["vertices"] for t in sup.tracked],
-            }
-        },
-    )
+    merge_metrics(out_dir, {"sync": _sync_metrics(cfg, sup.tracked)})
     metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete=not interrupted)
     if interrupted:
         raise Interrupted(

@@ -7,7 +7,6 @@ comparison pictures go to `plots/eval_render_%06d.png` (neuv_slam/runs/evaluate.
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,8 @@ import numpy as np
 import torch
 
 from neuv_slam.metrics.image import MS_SSIM_WEIGHTS, ms_ssim, psnr, ssim
-from neuv_slam.runs.inputs import RunInputs, dataset_frames
+from neuv_slam.runs.folder import PLOTS
+from neuv_slam.runs.inputs import EvalOptions, RunInputs, dataset_frames
 
 __all__ = ["MS_SSIM_WINDOW", "eval_rendering", "save_comparison"]
 
@@ -84,10 +84,61 @@ def save_comparison(path: Path, frame, rgb: np.ndarray, depth: np.ndarray, text:
         raise OSError(f"cannot write {path}")
 
 
+def _lines(
+    run_dir: Path, est: np.ndarray, index: np.ndarray, every: int, keyframes: set, skip_kf: bool
+) -> list[tuple[int, int]]:
+    """(pose line, dataset frame) of every k-th processed frame, keyframes (dataset indices) left
+    out with skip_kf."""
+    lines = [
+        (n, int(index[n]))
+        for n in range(0, len(est), every)
+        if not (skip_kf and int(index[n]) in keyframes)
+    ]
+    if not lines:
+        raise ValueError(f"{run_dir}: no frame left to render (every {every}, keyframes excluded)")
+    return lines
+
+
+def _frame_row(
+    i: int, rgb: torch.Tensor, depth: torch.Tensor, frame, mask_invalid: bool, lpips_fn, big: bool
+) -> dict:
+    """The metrics of dataset frame i rendered as rgb (H, W, 3) [0, 1] and depth (H, W) metres."""
+    gt_rgb = torch.from_numpy(frame.rgb)
+    gt_depth = torch.from_numpy(frame.depth)
+    valid = gt_depth > 0
+    mask = valid if mask_invalid else None
+    row = {
+        "frame": i,
+        "psnr": float(psnr(rgb, gt_rgb, mask=mask)),
+        "ssim": float(ssim(rgb, gt_rgb, mask=mask)),
+        "ms_ssim": float(ms_ssim(rgb, gt_rgb, mask=mask)) if big else None,
+        "depth_l1_cm": float((depth - gt_depth).abs()[valid].mean() * 100) if valid.any() else None,
+    }
+    pair = (rgb, gt_rgb) if mask is None else (rgb * mask[..., None], gt_rgb * mask[..., None])
+    row["lpips"] = lpips_fn(*pair)
+    return row
+
+
+def _protocol(every: int, options: EvalOptions, k) -> str:
+    masking = (
+        "pixels with invalid input depth excluded (LPIPS: both images zeroed there)"
+        if options.mask_invalid_depth
+        else "all pixels"
+    )
+    return (
+        f"map rendered at the estimated pose of every k-th processed frame (k = {every}) "
+        f"(keyframes {'excluded' if options.no_keyframes else 'included'}), compared with the "
+        f"input frame at {k.width}x{k.height}, rendered colour clamped to [0, 1]; {masking}; "
+        "mean over frames of per-frame PSNR, SSIM "
+        "(11x11 Gaussian, sigma 1.5), MS-SSIM (5 scales), LPIPS (AlexNet); depth L1 (cm) over "
+        "pixels with valid input depth"
+    )
+
+
 def eval_rendering(
     run_dir: Path,
     inputs: RunInputs,
-    args: argparse.Namespace,
+    options: EvalOptions,
     stamps: np.ndarray,
     est: np.ndarray,
     load_state: Callable,
@@ -97,26 +148,19 @@ def eval_rendering(
     stamps (N,), est (N, 4, 4): the estimated trajectory; load_state(run_dir, device) gives the run's
     map (anything with `render(c2w, intrinsics)` and `keyframe_indices`).
     """
-    every = args.every if args.every is not None else inputs.cfg.eval.render_every
+    every = options.every if options.every is not None else inputs.cfg.eval.render_every
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
     ds = inputs.dataset
-    index = dataset_frames(run_dir, stamps, ds)
-    state = load_state(run_dir, args.device)
+    state = load_state(run_dir, options.device)
     keyframes = {int(k) for k in state.keyframe_indices}
-    # (pose line, dataset frame): every k-th processed frame, keyframes (dataset indices) optional.
-    lines = [
-        (n, int(index[n]))
-        for n in range(0, len(est), every)
-        if not (args.no_keyframes and int(index[n]) in keyframes)
-    ]
-    if not lines:
-        raise ValueError(f"{run_dir}: no frame left to render (every {every}, keyframes excluded)")
+    index = dataset_frames(run_dir, stamps, ds)
+    lines = _lines(run_dir, est, index, every, keyframes, options.no_keyframes)
     frames = [i for _, i in lines]
     lpips_fn = _Lpips()
     k = ds.intrinsics
     big_enough = min(k.height, k.width) >= MS_SSIM_WINDOW * 2 ** (len(MS_SSIM_WEIGHTS) - 1)
-    n_img = len(frames) if args.images < 0 else args.images
+    n_img = len(frames) if options.images < 0 else options.images
     picks = (
         set(np.linspace(0, len(frames) - 1, n_img).round().astype(int).tolist()) if n_img else set()
     )
@@ -127,50 +171,18 @@ def eval_rendering(
             rgb, depth = state.render(torch.as_tensor(est[line], dtype=torch.float32), k)
         rgb = _as_image(rgb, "rgb", (k.height, k.width, 3)).clamp(0, 1)
         depth = _as_image(depth, "depth", (k.height, k.width))
-        gt_rgb = torch.from_numpy(frame.rgb)
-        gt_depth = torch.from_numpy(frame.depth)
-        valid = gt_depth > 0
-        mask = valid if args.mask_invalid_depth else None
-        row = {
-            "frame": i,
-            "psnr": float(psnr(rgb, gt_rgb, mask=mask)),
-            "ssim": float(ssim(rgb, gt_rgb, mask=mask)),
-            "ms_ssim": float(ms_ssim(rgb, gt_rgb, mask=mask)) if big_enough else None,
-            "depth_l1_cm": float((depth - gt_depth).abs()[valid].mean() * 100)
-            if valid.any()
-            else None,
-        }
-        pair = (rgb, gt_rgb) if mask is None else (rgb * mask[..., None], gt_rgb * mask[..., None])
-        row["lpips"] = lpips_fn(*pair)
+        row = _frame_row(i, rgb, depth, frame, options.mask_invalid_depth, lpips_fn, big_enough)
         per_frame.append(row)
         if n in picks:
+            path = run_dir / PLOTS / f"eval_render_{i:06d}.png"
             text = f"frame {i}  PSNR {row['psnr']:.2f} dB"
-            save_comparison(
-                run_dir / "plots" / f"eval_render_{i:06d}.png",
-                frame,
-                rgb.numpy(),
-                depth.numpy(),
-                text,
-            )
+            save_comparison(path, frame, rgb.numpy(), depth.numpy(), text)
 
     def mean(key: str) -> float | None:
         vals = [r[key] for r in per_frame if r[key] is not None]
         return float(np.mean(vals)) if vals else None
 
     ms_status = "ok" if big_enough else f"unavailable: images of {k.width}x{k.height} are too small"
-    masking = (
-        "pixels with invalid input depth excluded (LPIPS: both images zeroed there)"
-        if args.mask_invalid_depth
-        else "all pixels"
-    )
-    protocol = (
-        f"map rendered at the estimated pose of every k-th processed frame (k = {every}) "
-        f"(keyframes {'excluded' if args.no_keyframes else 'included'}), compared with the input "
-        f"frame at {k.width}x{k.height}, rendered colour clamped to [0, 1]; {masking}; "
-        "mean over frames of per-frame PSNR, SSIM "
-        "(11x11 Gaussian, sigma 1.5), MS-SSIM (5 scales), LPIPS (AlexNet); depth L1 (cm) over "
-        "pixels with valid input depth"
-    )
     return {
         "psnr": mean("psnr"),
         "ssim": mean("ssim"),
@@ -180,10 +192,10 @@ def eval_rendering(
         "ms_ssim_status": ms_status,
         "lpips_status": lpips_fn.status,
         "every": every,
-        "keyframes": "excluded" if args.no_keyframes else "included",
-        "mask_invalid_depth": bool(args.mask_invalid_depth),
+        "keyframes": "excluded" if options.no_keyframes else "included",
+        "mask_invalid_depth": bool(options.mask_invalid_depth),
         "frames": frames,
         "n_frames": len(frames),
         "per_frame": per_frame,
-        "protocol": protocol,
+        "protocol": _protocol(every, options, k),
     }

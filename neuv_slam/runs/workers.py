@@ -21,8 +21,7 @@ import torch
 from neuv_slam.config import Config
 from neuv_slam.datasets import make_dataset
 from neuv_slam.runs.folder import load_checkpoint
-from neuv_slam.slam.system import SlamSystem, initial_pose
-from neuv_slam.slam.tracker import predict_pose
+from neuv_slam.slam.system import SlamSystem
 
 __all__ = ["FAIL_ENV", "FAIL_KIND_ENV", "POLL_S", "Link", "child_main", "map_loop", "track_loop"]
 
@@ -132,9 +131,8 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
     fail_at = _fail_at("tracker")
     view = _MapView(system, link)
     view.wait_for(0)
-    start, last, prev = view.first["start"], view.first["last"], view.first["prev"]
-    last = last.to(device)
-    prev = None if prev is None else prev.to(device)
+    start = view.first["start"]
+    system.start_from(view.first["last"], view.first["prev"])
     for i in range(start, len(dataset)):
         if link.stop.is_set():
             break
@@ -149,10 +147,8 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
             view.refresh(block=True)
         view.wait_for(version)
         _maybe_fail("tracker", fail_at, i)
-        res = system.tracker.track(
-            system.nmap, system.to_device(dataset[i]), predict_pose(last, prev, cfg.tracking.motion)
-        )
-        prev, last = last, res.c2w
+        res = system.track(system.to_device(dataset[i]))
+        system.advance(res.c2w)
         link.track.put({"index": i, "c2w": res.c2w.cpu().numpy(), "iter_ms": res.iter_ms})
         hmv = system.nmap.hmv
         info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
@@ -185,9 +181,8 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         system.load_state_dict(state)
         wall_before = float(state.get("wall_s", 0.0))
     else:
-        frame0 = dataset[0]
         _maybe_fail("mapper", fail_at, 0)
-        system.record(frame0, system.mapper.step(system.to_device(frame0), initial_pose(frame0)))
+        system.process(dataset[0])  # frame 0 anchors the map: no tracking
     version, upto = 0, system.frames_done - 1
 
     def publish(**extra) -> None:
@@ -213,11 +208,10 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         _maybe_fail("mapper", fail_at, i)
         frame = dataset[i]
         c2w = torch.as_tensor(msg["c2w"], device=device)
-        system.tracking_ms.extend(msg["iter_ms"])
-        mapped = system.frames_done % cfg.mapping.every == 0
+        mapped = system.mapping_due
         if mapped:
-            c2w = system.mapper.step(system.to_device(frame), c2w)
-        system.record(frame, c2w)
+            c2w = system.map(system.to_device(frame), c2w)
+        system.record(frame, c2w, msg["iter_ms"])
         upto = i
         if mapped:
             version += 1

@@ -140,6 +140,17 @@ class Mapper:
             frame.intrinsics,
         )
 
+    def _integrate(self, frame: FrameData, c2w: torch.Tensor, first: bool) -> float:
+        """Grow the map by the frame's observed points; returns the fraction of them that lay inside
+        the map before (0 for the first frame). The field grows with the vertex optimiser, which
+        carries its state over (field.storage)."""
+        points, is_edge = self.nmap.observed_points(frame, c2w, self.map_cfg.point_stride)
+        coverage = 0.0 if first else self.nmap.coverage(points)
+        res = self.nmap.allocate(points, is_edge, c2w)
+        self.nmap.field.ensure_capacity(self.nmap.hmv.num_vertices, self.optimizers[0])
+        self.nmap.init_vertices(res.new_vertices, frame, c2w)
+        return coverage
+
     def _window(self) -> list[int]:
         n = len(self.keyframes)
         if n == 0:
@@ -151,8 +162,7 @@ class Mapper:
         """Integrate a tracked frame and run one mapping step. Returns its (refined) pose (4, 4)."""
         first = not self.keyframes
         c2w = c2w.detach().to(self.nmap.device, torch.float32)
-        coverage = 0.0 if first else self.nmap.coverage(frame, c2w, self.map_cfg.point_stride)
-        self.nmap.integrate(frame, c2w, self.map_cfg.point_stride, self.optimizers[0])
+        coverage = self._integrate(frame, c2w, first)
         window = self._window()
         refine = self.cfg.refine_poses and not first
         xi_cur = torch.zeros(6, device=c2w.device, requires_grad=refine)

@@ -18,7 +18,7 @@ from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, total_loss
 from neuv_slam.render.sampling import RaySamples, sample_rays
-from neuv_slam.render.volume import RenderOut, corner_ids, first_crossing, render_rays
+from neuv_slam.render.volume import RenderOut, render_samples
 from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
@@ -71,31 +71,40 @@ class NeuralMap:
 
     # -- growth -------------------------------------------------------------------------------------
 
-    def integrate(
-        self,
-        frame: FrameData,
-        c2w: torch.Tensor,
-        point_stride: int,
-        optimizer: torch.optim.Optimizer | None = None,
-    ) -> AllocResult:
-        """Allocate voxels for the frame's observed points (edge points first) and initialise new vertices.
-
-        c2w: (4, 4) the frame's (tracked) pose. The optimizer, if given, follows parameter growth.
-        """
+    def observed_points(
+        self, frame: FrameData, c2w: torch.Tensor, point_stride: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's valid depth back-projected at pose c2w (4, 4), every `point_stride`-th pixel:
+        points (P, 3) world metres and is_edge (P,) bool (Canny edge pixels)."""
         k = frame.intrinsics
-        c2w = c2w.detach()
-        points, is_edge = frame_points(
-            frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w, point_stride
+        return frame_points(
+            frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w.detach(), point_stride
         )
-        res = self.hmv.allocate(*self._band_points(points, is_edge, c2w))
-        self.field.ensure_capacity(self.hmv.num_vertices, optimizer)
-        if self.sdf_init == "depth" and res.new_vertices.numel() > 0:
-            xyz = self.hmv.vertex_positions(res.new_vertices)
-            s = sdf_from_depth(
-                xyz, frame.depth, k.fx, k.fy, k.cx, k.cy, c2w, self.render_cfg.truncation
-            )
-            self.field.set_sdf(res.new_vertices, s)
-        return res
+
+    def allocate(
+        self, points: torch.Tensor, is_edge: torch.Tensor, c2w: torch.Tensor
+    ) -> AllocResult:
+        """Allocate voxels for observed points (P, 3) seen from pose c2w (4, 4), edge points first
+        (HashMV.allocate), with the truncation band around each (see `_band_points`).
+
+        The field is not grown here: whoever owns its optimiser grows it with
+        `field.ensure_capacity(hmv.num_vertices, optimizer)`, then calls `init_vertices`.
+        """
+        return self.hmv.allocate(*self._band_points(points, is_edge, c2w.detach()))
+
+    def init_vertices(
+        self, new_vertices: torch.Tensor, frame: FrameData, c2w: torch.Tensor
+    ) -> None:
+        """Initial SDF of newly allocated vertices (N,) int64: from the frame's depth at pose c2w
+        (4, 4) with `field.sdf_init: depth`, else left at zero."""
+        if self.sdf_init != "depth" or new_vertices.numel() == 0:
+            return
+        k = frame.intrinsics
+        xyz = self.hmv.vertex_positions(new_vertices)
+        s = sdf_from_depth(
+            xyz, frame.depth, k.fx, k.fy, k.cx, k.cy, c2w.detach(), self.render_cfg.truncation
+        )
+        self.field.set_sdf(new_vertices, s)
 
     def _band_points(
         self, points: torch.Tensor, is_edge: torch.Tensor, c2w: torch.Tensor
@@ -114,12 +123,8 @@ class NeuralMap:
             torch.cat([is_edge, is_edge, is_edge]),
         )
 
-    def coverage(self, frame: FrameData, c2w: torch.Tensor, point_stride: int) -> float:
-        """Fraction of the frame's observed points already inside allocated voxels."""
-        k = frame.intrinsics
-        points, _ = frame_points(
-            frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w.detach(), point_stride
-        )
+    def coverage(self, points: torch.Tensor) -> float:
+        """Fraction of points (P, 3) world metres already inside allocated voxels."""
         if points.shape[0] == 0:
             return 0.0
         level, _ = self.hmv.locate(points)
@@ -138,10 +143,8 @@ class NeuralMap:
         """Render rays: rays_o, rays_d (R, 3) world, unit; near, far: (R,) metres along the ray
         (near defaults to the camera).
 
-        Sample positions are recomputed from rays_o + t * rays_d so that gradients reach the pose.
-        With a surface band, colour is decoded only for samples that can carry weight (inside the
-        band around the first crossing): the others have weight 0, and skipping them removes most
-        of the decoder's cost.
+        Sampling runs without gradients; the field and the compositing are
+        render.volume.render_samples, through which gradients reach the field and the pose.
         """
         cfg = self.render_cfg
         near = torch.zeros_like(far) if near is None else near
@@ -156,38 +159,10 @@ class NeuralMap:
                 max_samples=cfg.max_samples,
                 jitter=jitter,
             )
-        kept = samples.ray_index
-        valid = samples.valid
-        t = samples.t
-        o = rays_o[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
-        d = rays_d[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
-        points = o + t[valid][:, None] * d
-        level = samples.level[valid]
-        vid = samples.voxel_id[valid]
-        ids, rows = corner_ids(self.hmv, self.field, level, vid)
-        uvw = self.hmv.local_coords(points, level, vid)
-        sdf = t.new_zeros(t.shape).index_put((valid,), self.field.query_sdf(ids, uvw, rows))
         band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
-        colour, crossing = valid, None
-        if band is not None:
-            crossing = first_crossing(sdf, t, valid)  # render_rays' band needs it too
-            t_cross, found = crossing
-            half = 0.5 * samples.delta
-            # Inclusive edges: a superset of render_rays' band (whose edge samples weigh 0). Keep it
-            # so: the decoder's batch size changes float rounding and with it the trajectories.
-            near_band = (t + half >= (t_cross - band)[:, None]) & (
-                t - half <= (t_cross + band)[:, None]
-            )
-            colour = valid & (near_band | ~found[:, None])
-        pick = colour[valid]
-        rgb_valid = t.new_zeros(pick.shape[0], 3)
-        rgb_valid[pick] = self.field.query_color(ids[pick], uvw[pick], rows)
-        rgb = t.new_zeros(*t.shape, 3).index_put((valid,), rgb_valid)
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
-        out = render_rays(
-            sdf, rgb, t, valid, sharp, delta=samples.delta, surface_band=band, crossing=crossing
-        )
-        return RayRender(out, samples, sdf, kept)
+        out, sdf = render_samples(self.hmv, self.field, samples, rays_o, rays_d, sharp, band)
+        return RayRender(out, samples, sdf, samples.ray_index)
 
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:
         """Far bound of rays with observed distance t_gt (R,): just past the truncation band behind it."""

@@ -1,7 +1,10 @@
-"""One SLAM system in one process: tracker and mapper around a shared NeuralMap, frame by frame.
+"""One SLAM system: tracker and mapper around a NeuralMap, frame by frame.
 
-`SlamSystem.process` is the whole per-frame algorithm; the sequential pipeline calls it in a loop and
-the two-process pipeline splits it between a tracker and a mapper process.
+The per-frame algorithm is written once, as three steps: `track` (the frame's pose), `map` (when
+`mapping_due`: integrate the frame and optimise the map, refining the pose) and `record` (book the
+final pose). `process` runs the three for the sequential mode; in the two-process mode the tracker
+process runs `track` (moving its motion model on with `advance`) and the mapper process `map` and
+`record` (neuv_slam/runs/workers.py), so both modes run the same code.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from neuv_slam.datasets.frame import Frame
 from neuv_slam.slam.mapper import Mapper
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, frame_to_device
-from neuv_slam.slam.tracker import Tracker, predict_pose
+from neuv_slam.slam.tracker import Tracker, TrackResult, predict_pose
 
 __all__ = ["SlamSystem", "Trajectory", "initial_pose"]
 
@@ -73,9 +76,9 @@ class Trajectory:
         return cls(**state)
 
 
-def initial_pose(frame: Frame) -> torch.Tensor:
+def initial_pose(frame: Frame | FrameData) -> torch.Tensor:
     """The first frame anchors the map: at its GT pose where there is one (the NICE-SLAM/Vox-Fusion
-    protocol, so meshes compare with GT meshes without alignment), else at the identity."""
+    protocol, so meshes compare with GT meshes without alignment), else at the identity. (4, 4) float32."""
     if frame.c2w_gt is not None:
         return torch.as_tensor(frame.c2w_gt, dtype=torch.float32)
     return torch.eye(4)
@@ -101,27 +104,49 @@ class SlamSystem:
         return frame_to_device(frame, self.device, self.cfg.map.canny_low, self.cfg.map.canny_high)
 
     def process(self, frame: Frame) -> torch.Tensor:
-        """Track (except the first frame), then map every `mapping.every` frames. Returns c2w (4, 4)."""
+        """The whole per-frame algorithm: track, map if due, record. Returns the final c2w (4, 4)."""
         fd = self.to_device(frame)
-        if self._last is None:
-            c2w = initial_pose(frame).to(self.device)
-        else:
-            guess = predict_pose(self._last, self._prev, self.cfg.tracking.motion)
-            res = self.tracker.track(self.nmap, fd, guess)
-            self.tracking_ms.extend(res.iter_ms)
-            c2w = res.c2w
-        if self.frames_done % self.cfg.mapping.every == 0:
-            c2w = self.mapper.step(fd, c2w)
-        self.record(frame, c2w)
+        res = self.track(fd)
+        c2w = self.map(fd, res.c2w) if self.mapping_due else res.c2w
+        self.record(frame, c2w, res.iter_ms)
         return c2w
 
-    def record(self, frame: Frame, c2w: torch.Tensor) -> None:
-        """Book a finished frame with its final pose c2w (4, 4): the motion model's last two poses,
-        the trajectory, the frame count. `process` ends with it; the two-process mapper, whose poses
-        come from the tracker process, calls it per frame, so checkpoints resume in either mode."""
-        self._prev, self._last = self._last, c2w.detach()
+    def track(self, frame: FrameData) -> TrackResult:
+        """The frame's pose: the anchor (initial_pose) before any frame was booked, else tracked
+        against the map from the motion model's guess (tracking.motion)."""
+        if self._last is None:
+            return TrackResult(initial_pose(frame).to(self.device), float("nan"), 0, [])
+        guess = predict_pose(self._last, self._prev, self.cfg.tracking.motion)
+        return self.tracker.track(self.nmap, frame, guess)
+
+    @property
+    def mapping_due(self) -> bool:
+        """Whether the next frame is mapped: every `mapping.every`-th frame, the first included."""
+        return self.frames_done % self.cfg.mapping.every == 0
+
+    def map(self, frame: FrameData, c2w: torch.Tensor) -> torch.Tensor:
+        """Integrate the frame at pose c2w (4, 4) and run a mapping step; returns the pose as mapping
+        refined it."""
+        return self.mapper.step(frame, c2w)
+
+    def record(self, frame: Frame, c2w: torch.Tensor, tracking_ms: list[float]) -> None:
+        """Book a finished frame with its final pose c2w (4, 4) and the times of its tracking
+        iterations: the motion model, the trajectory, the frame count (checkpoints resume from it)."""
+        self.advance(c2w)
         self.traj.append(frame, c2w, frame.c2w_gt)
+        self.tracking_ms.extend(tracking_ms)
         self.frames_done += 1
+
+    def advance(self, c2w: torch.Tensor) -> None:
+        """The motion model moves on to pose c2w (4, 4): it becomes the last pose, the last the
+        previous one. `record` does it; the tracker process calls it alone (it books nothing)."""
+        self._prev, self._last = self._last, c2w.detach()
+
+    def start_from(self, last: torch.Tensor, prev: torch.Tensor | None) -> None:
+        """Set the motion model's last two poses (4, 4): the tracker process starts from the
+        mapper's state (a fresh run after frame 0, or a checkpoint)."""
+        self._last = last.detach().to(self.device)
+        self._prev = None if prev is None else prev.detach().to(self.device)
 
     def finish(self) -> None:
         """After the last frame: the global refinement over all keyframes (mapping.final_iters)."""

@@ -68,9 +68,7 @@ class Tracker:
         # One pixel set for all iterations: the losses of different iterations are then comparable,
         # so "lowest loss" picks the best pose rather than the luckiest draw of rays.
         u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
-        for p in nmap.field.parameters():
-            p.requires_grad_(False)
-        try:
+        with nmap.field.frozen():
             c2w0 = inits[0] if len(inits) == 1 else self._best_start(nmap, frame, u, v, inits)
             best = c2w0.clone()
             # Rotate about the frame's median-depth point (see geometry.retract_pose).
@@ -97,9 +95,6 @@ class Tracker:
                 iter_ms.append((time.perf_counter() - t0) * 1000)
                 if (torch.cat([rho, phi]).detach() - xi.detach()).abs().max() < cfg.early_stop:
                     break
-        finally:
-            for p in nmap.field.parameters():
-                p.requires_grad_(True)
         if not torch.isfinite(best).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
         return TrackResult(best, best_loss, it, iter_ms)
