@@ -142,6 +142,8 @@ def test_prefetch_yields_the_same_frames(replica_dir):
     assert [f.index for f in threaded] == [0, 1, 2, 3]
     for f in threaded:
         np.testing.assert_array_equal(f.depth, ds[f.index].depth)
+    for prefetch in (0, 2):  # a resumed run reads from its next frame on
+        assert [f.index for f in ds.frames(prefetch, start=2)] == [2, 3]
     it = ds.frames(prefetch=2)
     next(it)
     it.close()  # stopping early must not hang on the worker thread

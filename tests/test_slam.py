@@ -85,7 +85,8 @@ def test_sigint_leaves_checkpoint_and_resume_completes_identically(tmp_path, cac
 
 def test_record_books_a_frame_as_process_does(cache):
     """SlamSystem.record, which the two-process mapper calls per frame: the last two poses shift,
-    the trajectory and the frame count grow, and the checkpoint state carries them."""
+    the trajectory, the tracking times and the frame count grow, and the checkpoint state carries
+    them."""
     from neuv_slam.datasets import make_dataset
     from neuv_slam.slam.system import SlamSystem
 
@@ -95,8 +96,9 @@ def test_record_books_a_frame_as_process_does(cache):
     assert system.last_pose is None and system.prev_pose is None
     poses = [torch.eye(4), torch.eye(4) + 0.01]
     for i, c2w in enumerate(poses):
-        system.record(ds[i], c2w.requires_grad_(True))
+        system.record(ds[i], c2w.requires_grad_(True), [float(i)])
     assert system.frames_done == 2 and system.traj.indices == [0, 1]
+    assert system.tracking_ms == [0.0, 1.0]
     assert torch.equal(system.last_pose, poses[1]) and not system.last_pose.requires_grad
     assert torch.equal(system.prev_pose, poses[0])
     np.testing.assert_array_equal(system.traj.c2w[1], poses[1].detach().double().numpy())
@@ -104,3 +106,37 @@ def test_record_books_a_frame_as_process_does(cache):
     state = system.state_dict()
     assert state["last"] is system.last_pose and state["prev"] is system.prev_pose
     assert state["frames_done"] == 2
+
+
+def test_the_two_process_split_runs_the_same_algorithm(cache):
+    """The per-frame algorithm is written once: a tracker system (track + advance, against the
+    mapper's published map) and a mapper system (map + record), as the two processes run them,
+    give process()'s trajectory bit for bit when the mapper does not refine the tracked pose (the
+    only thing the tracker process cannot see in time) and the tracker waits for every map."""
+    from neuv_slam.datasets import make_dataset
+    from neuv_slam.slam.system import SlamSystem
+
+    cfg = sf.slam_config(
+        cache,
+        "mapping.refine_poses=false",
+        "tracking.iters=3",
+        "mapping.iters=2",
+        "mapping.first_iters=5",
+        "mapping.every=2",
+    )
+    ds = make_dataset(cfg.data)
+    whole = SlamSystem(cfg, "cpu")
+    for i in range(4):
+        whole.process(ds[i])
+    mapper, tracker = SlamSystem(cfg, "cpu"), SlamSystem(cfg, "cpu")
+    mapper.process(ds[0])
+    tracker.start_from(mapper.last_pose, mapper.prev_pose)
+    for i in range(1, 4):
+        tracker.nmap.load_state_dict(mapper.nmap.state_dict())
+        fd = tracker.to_device(ds[i])
+        res = tracker.track(fd)
+        tracker.advance(res.c2w)
+        c2w = mapper.map(mapper.to_device(ds[i]), res.c2w) if mapper.mapping_due else res.c2w
+        mapper.record(ds[i], c2w, res.iter_ms)
+    np.testing.assert_array_equal(np.stack(mapper.traj.c2w), np.stack(whole.traj.c2w))
+    assert len(mapper.tracking_ms) == len(whole.tracking_ms) == 9

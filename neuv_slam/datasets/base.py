@@ -242,13 +242,14 @@ class RGBDDataset(abc.ABC):
     def __iter__(self) -> Iterator[Frame]:
         return self.frames(self.cfg.prefetch)
 
-    def frames(self, prefetch: int = 0) -> Iterator[Frame]:
-        """Frames in order; with prefetch > 0 a background thread keeps up to that many loaded ahead.
+    def frames(self, prefetch: int = 0, start: int = 0) -> Iterator[Frame]:
+        """Frames in order from index `start`; with prefetch > 0 a background thread keeps up to
+        that many loaded ahead (data.prefetch: the runners read their frames through it).
 
         A loading error in the thread is re-raised here, at the frame it happened.
         """
         if prefetch <= 0:
-            for i in range(len(self)):
+            for i in range(start, len(self)):
                 yield self[i]
             return
         q: queue.Queue = queue.Queue(maxsize=prefetch)
@@ -265,7 +266,7 @@ class RGBDDataset(abc.ABC):
 
         def work() -> None:
             try:
-                for i in range(len(self)):
+                for i in range(start, len(self)):
                     if not put(("frame", self[i])):
                         return
                 put(("end", None))

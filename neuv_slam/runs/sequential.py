@@ -8,6 +8,7 @@ checkpoint).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import time
@@ -103,9 +104,9 @@ def run_sequential(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: boo
     same_volume = SameVolume(cfg, out_dir, resume)
     interrupted = False
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
-    with _StopFlag() as stop:
-        for i in range(start, len(dataset)):
-            frame = dataset[i]
+    frames = dataset.frames(cfg.data.prefetch, start)
+    with _StopFlag() as stop, contextlib.closing(frames):
+        for i, frame in enumerate(frames, start):
             system.process(frame)
             clock.pause(same_volume.maybe_render(system, frame))
             _log_frame(system, i)

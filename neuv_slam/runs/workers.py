@@ -133,7 +133,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
     view.wait_for(0)
     start = view.first["start"]
     system.start_from(view.first["last"], view.first["prev"])
-    for i in range(start, len(dataset)):
+    for i, frame in enumerate(dataset.frames(cfg.data.prefetch, start), start):
         if link.stop.is_set():
             break
         view.refresh(block=False)
@@ -147,7 +147,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
             view.refresh(block=True)
         view.wait_for(version)
         _maybe_fail("tracker", fail_at, i)
-        res = system.track(system.to_device(dataset[i]))
+        res = system.track(system.to_device(frame))
         system.advance(res.c2w)
         link.track.put({"index": i, "c2w": res.c2w.cpu().numpy(), "iter_ms": res.iter_ms})
         hmv = system.nmap.hmv
@@ -184,6 +184,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         _maybe_fail("mapper", fail_at, 0)
         system.process(dataset[0])  # frame 0 anchors the map: no tracking
     version, upto = 0, system.frames_done - 1
+    frames = dataset.frames(cfg.data.prefetch, system.frames_done)
 
     def publish(**extra) -> None:
         snap = {"version": version, "upto": upto, "nmap": _clone(system.nmap.state_dict())}
@@ -206,7 +207,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         if i != system.frames_done:
             raise RuntimeError(f"mapper expected frame {system.frames_done}, the tracker sent {i}")
         _maybe_fail("mapper", fail_at, i)
-        frame = dataset[i]
+        frame = next(frames)
         c2w = torch.as_tensor(msg["c2w"], device=device)
         mapped = system.mapping_due
         if mapped:
