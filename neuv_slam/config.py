@@ -266,6 +266,14 @@ def _validate(cfg: Config) -> None:
     ]:
         if dev is not None:
             check(bool(_DEVICE_RE.match(dev)), key, "cpu, cuda, cuda:N or mps", dev)
+    check(0 <= cfg.seed < 2**64, "seed", "an integer in [0, 2**64)", cfg.seed)
+    # The name becomes a folder under outputs/: it must stay one folder there.
+    check(
+        ".." not in cfg.name and not re.search(r"[/\\]", cfg.name),
+        "name",
+        "a plain folder name (no '..', no path separator)",
+        cfg.name,
+    )
     d = cfg.data
     check(d.start >= 0, "data.start", ">= 0", d.start)
     check(d.stride >= 1, "data.stride", ">= 1", d.stride)
@@ -298,6 +306,10 @@ def _validate(cfg: Config) -> None:
     check(cfg.render.step_size > 0, "render.step_size", "> 0", cfg.render.step_size)
     check(cfg.render.truncation > 0, "render.truncation", "> 0 metres", cfg.render.truncation)
     check(cfg.render.max_samples >= 1, "render.max_samples", ">= 1", cfg.render.max_samples)
+    check(cfg.render.max_depth > 0, "render.max_depth", "> 0 metres", cfg.render.max_depth)
+    for name in ("feature_dim", "decoder_hidden", "decoder_layers"):
+        value = getattr(cfg.field, name)
+        check(value >= 1, f"field.{name}", ">= 1", value)
     for section, names in [("tracking", ("iters", "rays")), ("mapping", ("rays", "every"))]:
         for name in names:
             value = getattr(getattr(cfg, section), name)
@@ -305,7 +317,10 @@ def _validate(cfg: Config) -> None:
     for name in ("iters", "final_iters"):
         value = getattr(cfg.mapping, name)
         check(value >= 0, f"mapping.{name}", ">= 0", value)
-    check(cfg.mapping.window >= 0, "mapping.window", ">= 0", cfg.mapping.window)
+    check(cfg.mapping.window >= 1, "mapping.window", ">= 1", cfg.mapping.window)
+    for name in ("lr_field", "lr_feature", "lr_decoder", "lr_pose"):
+        value = getattr(cfg.mapping, name)
+        check(value >= 0, f"mapping.{name}", ">= 0 (0 = frozen)", value)
     t = cfg.tracking
     for name in ("lr", "lr_rot"):
         check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))

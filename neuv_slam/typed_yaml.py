@@ -20,6 +20,7 @@ import yaml
 __all__ = [
     "ConfigError",
     "build_dataclass",
+    "describe_yaml_error",
     "leaf_sources",
     "load_yaml_chain",
     "nest",
@@ -36,13 +37,23 @@ class ConfigError(ValueError):
 # Raw YAML loading. `sources` maps a dotted key to where its value came from, for error messages.
 
 
+def describe_yaml_error(e: yaml.YAMLError) -> str:
+    """One line for a YAML error: 'line L, column C: problem' where PyYAML knows the place."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or str(e)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return where + " ".join(str(problem).split())
+
+
 def _read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}); expected a YAML file") from e
     except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: invalid YAML: {e}") from e
+        raise ConfigError(f"{path}: invalid YAML: {describe_yaml_error(e)}") from e
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -109,6 +120,11 @@ def load_yaml_chain(
     merged: dict = {}
     sources: dict[str, str] = {}
     for parent in parents:
+        if not (path.parent / parent).is_file():
+            raise ConfigError(
+                f"{path}: inherit_from: {parent!r} not found (expected a file at "
+                f"{path.parent / parent}, relative to this file)"
+            )
         merged, sources = overlay(
             merged, sources, *load_yaml_chain(path.parent / parent, ignore, (*stack, path))
         )
@@ -235,7 +251,9 @@ def parse_override(text: str, root: type) -> tuple[str, Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else None
     except yaml.YAMLError as e:
-        raise ConfigError(f"override {text!r}: value is not valid YAML: {e}") from e
+        raise ConfigError(
+            f"override {text!r}: value is not valid YAML: {describe_yaml_error(e)}"
+        ) from e
     if isinstance(value, str) and value.lower() == "none" and _allows_none(tp):
         value = None
     return key, value
