@@ -6,13 +6,18 @@
     root/poses.txt                optional: one camera-to-world 4x4 per line (16 numbers, row-major,
                                   OpenCV axes x right, y down, z forward); a row of nan = unknown
 
-Colour and depth are paired by file name (without extension) and ordered by name, numerically when
-every name is an integer.
+Colour and depth are paired by file name (without extension) and ordered naturally (the numbers in
+a name compared as numbers: frame_2 before frame_10). Every name must follow the sequence's naming
+(the same text around its numbers, e.g. frame_<n>); a stray file such as thumb.png among them is an
+error, as is a .png and a .jpg of the same frame. `frame_files(i)` gives the files of frame i.
 """
 
 from __future__ import annotations
 
 import math
+import re
+from collections import Counter
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -24,14 +29,51 @@ from neuv_slam.datasets.base import (
     RawImages,
     RGBDDataset,
     read_pose_lines,
+    read_text,
 )
 from neuv_slam.datasets.frame import Intrinsics
+from neuv_slam.typed_yaml import describe_yaml_error
 
-__all__ = ["FolderDataset"]
+__all__ = ["FolderDataset", "natural_key"]
 
 _RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 _REQUIRED = ("fx", "fy", "cx", "cy", "depth_scale")
 _OPTIONAL = ("distortion",)
+_NUMBER = re.compile(r"(\d+)", re.ASCII)
+_STRAY_SHOWN = 5  # stray names listed in the error
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key comparing the digit runs of `name` as integers ("f2" < "f10")."""
+    # re.split alternates text and digit runs (text first), so equal positions hold the same type.
+    return tuple(int(p) if i % 2 else p for i, p in enumerate(_NUMBER.split(name)))
+
+
+def _frames(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
+    """The images in folder by stem; DatasetError for two images of one stem or stray names."""
+    frames: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in suffixes:
+            continue
+        if p.stem in frames:
+            raise DatasetError(
+                f"ambiguous frame {p.stem!r}: both {frames[p.stem]} and {p} exist "
+                "(expected one image per frame name)"
+            )
+        frames[p.stem] = p
+    patterns = {stem: _NUMBER.sub("<n>", stem) for stem in frames}
+    counts = Counter(patterns.values())
+    if len(counts) > 1:
+        naming, _ = counts.most_common(1)[0]
+        stray = sorted(
+            (frames[s].name for s, pat in patterns.items() if pat != naming), key=natural_key
+        )
+        shown = ", ".join(stray[:_STRAY_SHOWN]) + (", ..." if len(stray) > _STRAY_SHOWN else "")
+        raise DatasetError(
+            f"{folder}: {len(stray)} file(s) do not follow the sequence's naming {naming!r} "
+            f"(<n> = frame number): {shown}; remove or rename them"
+        )
+    return frames
 
 
 @register_dataset("folder")
@@ -44,16 +86,14 @@ class FolderDataset(RGBDDataset):
                 raise DatasetError(
                     f"missing folder {self.root / sub} (see README: own data format)"
                 )
-        rgb = {
-            p.stem: p for p in (self.root / "rgb").iterdir() if p.suffix.lower() in _RGB_SUFFIXES
-        }
-        depth = {p.stem: p for p in (self.root / "depth").iterdir() if p.suffix.lower() == ".png"}
+        rgb = _frames(self.root / "rgb", _RGB_SUFFIXES)
+        depth = _frames(self.root / "depth", (".png",))
         if not rgb:
             raise DatasetError(f"no .png/.jpg images in {self.root / 'rgb'}")
         for stem in sorted(rgb.keys() ^ depth.keys()):
             where = "depth" if stem in rgb else "rgb"
             raise DatasetError(f"missing image file: {self.root / where / stem}.* (pair of {stem})")
-        names = sorted(rgb, key=int) if all(s.isdigit() for s in rgb) else sorted(rgb)
+        names = sorted(rgb, key=natural_key)
         self._rgb = [rgb[s] for s in names]
         self._depth = [depth[s] for s in names]
         self._meta = self._read_intrinsics_file()
@@ -67,9 +107,9 @@ class FolderDataset(RGBDDataset):
         if not path.is_file():
             raise DatasetError(f"missing intrinsics file: {path} (needs {', '.join(_REQUIRED)})")
         try:
-            meta = yaml.safe_load(path.read_text())
+            meta = yaml.safe_load(read_text(path))
         except yaml.YAMLError as e:
-            raise DatasetError(f"{path}: invalid YAML: {e}") from e
+            raise DatasetError(f"{path}: invalid YAML: {describe_yaml_error(e)}") from e
         if not isinstance(meta, dict):
             raise DatasetError(f"{path}: expected a mapping with {', '.join(_REQUIRED)}")
         unknown = sorted(set(meta) - set(_REQUIRED) - set(_OPTIONAL))
@@ -117,6 +157,12 @@ class FolderDataset(RGBDDataset):
 
     def _raw_distortion(self) -> list[float] | None:
         return self._meta.get("distortion")
+
+    def _raw_files(self, raw_i: int) -> dict[str, str]:
+        return {
+            "rgb": self._rgb[raw_i].relative_to(self.root).as_posix(),
+            "depth": self._depth[raw_i].relative_to(self.root).as_posix(),
+        }
 
     def _read_images(self, raw_i: int) -> RawImages:
         rgb_path, depth_path = self._rgb[raw_i], self._depth[raw_i]

@@ -21,6 +21,7 @@ from neuv_slam.datasets.base import (
     RawImages,
     RGBDDataset,
     read_pose_lines,
+    read_text,
 )
 from neuv_slam.datasets.frame import Intrinsics
 
@@ -66,7 +67,7 @@ class ReplicaDataset(RGBDDataset):
         for path in (self.root / "cam_params.json", self.root.parent / "cam_params.json"):
             if path.is_file():
                 try:
-                    cam = json.loads(path.read_text())["camera"]
+                    cam = json.loads(read_text(path))["camera"]
                 except (json.JSONDecodeError, KeyError, TypeError) as e:
                     raise DatasetError(
                         f"{path}: expected {{'camera': {{w, h, fx, ...}}}}: {e}"
@@ -103,6 +104,12 @@ class ReplicaDataset(RGBDDataset):
             )
         h, w = first.shape[:2]
         return Intrinsics(c.fx, c.fy, c.cx, c.cy, w, h), "the config (data.fx/fy/cx/cy)"
+
+    def _raw_files(self, raw_i: int) -> dict[str, str]:
+        return {
+            "rgb": self._rgb_path(raw_i).relative_to(self.root).as_posix(),
+            "depth": self._depth_path(raw_i).relative_to(self.root).as_posix(),
+        }
 
     def _read_images(self, raw_i: int) -> RawImages:
         rgb_path, depth_path = self._rgb_path(raw_i), self._depth_path(raw_i)

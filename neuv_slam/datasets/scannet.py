@@ -3,7 +3,8 @@
 Both common layouts are accepted: those folders directly under data.root, or under data.root/frames/
 (NICE-SLAM's layout). Depth is 640x480 in millimetres; the 1296x968 colour is resized to the depth
 resolution (INTER_AREA) and the depth camera's intrinsics (intrinsic_depth.txt) describe both, as in
-NICE-SLAM and Vox-Fusion. ScanNet marks frames without tracking with `-inf` poses: those are None.
+NICE-SLAM and Vox-Fusion. ScanNet marks frames without tracking with `-inf` poses: those are None;
+every other pose must be a rigid transform (all are read and checked when the sequence is opened).
 """
 
 from __future__ import annotations
@@ -14,7 +15,15 @@ import cv2
 import numpy as np
 
 from neuv_slam.datasets import register_dataset
-from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset, read_depth, read_rgb
+from neuv_slam.datasets.base import (
+    DatasetError,
+    RawImages,
+    RGBDDataset,
+    check_rigid,
+    read_depth,
+    read_rgb,
+    read_text,
+)
 from neuv_slam.datasets.frame import Intrinsics
 
 __all__ = ["ScanNetDataset", "read_matrix"]
@@ -28,7 +37,7 @@ def read_matrix(path: Path) -> np.ndarray:
         m = np.array(
             [
                 [float(x) for x in line.split()]
-                for line in path.read_text().split("\n")
+                for line in read_text(path).split("\n")
                 if line.strip()
             ]
         )
@@ -69,7 +78,14 @@ class ScanNetDataset(RGBDDataset):
                 raise DatasetError(f"missing image file: {base / 'color' / f'{i}.jpg'}")
             if i not in depths:
                 raise DatasetError(f"missing depth file: {base / 'depth' / f'{i}.png'}")
-        self._has_pose = (base / "pose").is_dir()
+        self._poses = (
+            [self._read_pose(i) for i in range(self._n)] if (base / "pose").is_dir() else None
+        )
+
+    def _read_pose(self, raw_i: int) -> np.ndarray | None:
+        path = self._base / "pose" / f"{raw_i}.txt"
+        pose = read_matrix(path)
+        return check_rigid(pose, str(path)) if np.isfinite(pose).all() else None
 
     def _raw_len(self) -> int:
         return self._n
@@ -93,20 +109,24 @@ class ScanNetDataset(RGBDDataset):
         K = read_matrix(path)
         return Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h), str(path)
 
+    def _raw_files(self, raw_i: int) -> dict[str, str]:
+        base = self._base.relative_to(self.root)
+        return {
+            "rgb": (base / "color" / f"{raw_i}.jpg").as_posix(),
+            "depth": (base / "depth" / f"{raw_i}.png").as_posix(),
+        }
+
     def _read_images(self, raw_i: int) -> RawImages:
-        rgb_path = self._base / "color" / f"{raw_i}.jpg"
-        depth_path = self._base / "depth" / f"{raw_i}.png"
+        files = self._raw_files(raw_i)
+        rgb_path, depth_path = self.root / files["rgb"], self.root / files["depth"]
         rgb = read_rgb(rgb_path)
         depth = read_depth(depth_path, self.depth_scale)
         rgb = cv2.resize(rgb, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
         return RawImages(rgb, depth, str(rgb_path), str(depth_path))
 
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
-        if not self._has_pose:
-            return None
-        pose = read_matrix(self._base / "pose" / f"{raw_i}.txt")
-        return pose if np.isfinite(pose).all() else None
+        return None if self._poses is None else self._poses[raw_i]
 
     @property
     def has_gt(self) -> bool:
-        return self._has_pose
+        return self._poses is not None

@@ -407,10 +407,14 @@ class SyntheticDataset(RGBDDataset):
     def _raw_intrinsics(self) -> tuple[Intrinsics, str]:
         return self._k, str(self.root / "intrinsics.json")
 
+    def _raw_files(self, raw_i: int) -> dict[str, str]:
+        return {"rgb": f"rgb/{raw_i:06d}.png", "depth": f"depth/{raw_i:06d}.png"}
+
     def _read_images(self, raw_i: int) -> RawImages:
-        rgb_path = self.root / "rgb" / f"{raw_i:06d}.png"
-        depth_path = self.root / "depth" / f"{raw_i:06d}.png"
-        return RawImages.read(rgb_path, depth_path, self.depth_scale)
+        files = self._raw_files(raw_i)
+        return RawImages.read(
+            self.root / files["rgb"], self.root / files["depth"], self.depth_scale
+        )
 
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
         return self._poses[raw_i]

@@ -5,10 +5,14 @@ pair closer than data.max_time_diff is a candidate, and candidates are accepted 
 closest, each image used at most once. Ground truth (motion capture, ~100 Hz, camera-to-world,
 OpenCV axes) is looked up at the nearest timestamp to the RGB image, within the same tolerance.
 Intrinsics and distortion of freiburg 1/2/3 are taken from the folder name unless the config sets them.
+Index entries must name files inside the sequence folder; ground truth whose rows are not unit
+quaternions is refused, and ground truth that covers none of the frames is a logged warning.
 """
 
 from __future__ import annotations
 
+import logging
+import posixpath
 import re
 from pathlib import Path
 
@@ -16,7 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from neuv_slam.datasets import register_dataset
-from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset
+from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset, read_text
 from neuv_slam.datasets.frame import Intrinsics
 
 __all__ = ["FREIBURG_CAMERAS", "TUMDataset", "associate", "read_tum_list", "read_tum_trajectory"]
@@ -28,14 +32,21 @@ FREIBURG_CAMERAS = {
     3: ((535.4, 539.2, 320.1, 247.6), [0.0, 0.0, 0.0, 0.0, 0.0]),
 }
 _FREIBURG_RE = re.compile(r"(?:freiburg|fr)([123])(?![0-9])", re.IGNORECASE)
+QUAT_NORM_TOL = (
+    0.01  # TUM writes 4 decimals (norms within 2e-4 of 1); anything further is not a rotation
+)
+log = logging.getLogger("neuv_slam")
 
 
 def read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
-    """`timestamp filename` lines (comments '#') -> (N,) float64 seconds and file names."""
+    """`timestamp filename` lines (comments '#') -> (N,) float64 seconds and file names.
+
+    The names are relative to the index file's folder; DatasetError for one that leaves it.
+    """
     if not path.is_file():
         raise DatasetError(f"missing index file: {path}")
     stamps, names = [], []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_text(path).splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         parts = line.split()
@@ -45,6 +56,13 @@ def read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
             raise DatasetError(f"{path}:{n}: expected 'timestamp filename', got {line!r}") from None
         if len(parts) != 2:
             raise DatasetError(f"{path}:{n}: expected 'timestamp filename', got {line!r}")
+        # Compared as written, not resolved: a symlinked rgb/ folder is a normal way to store data.
+        norm = posixpath.normpath(parts[1].replace("\\", "/"))
+        if posixpath.isabs(norm) or norm.split("/")[0] == "..":
+            raise DatasetError(
+                f"{path}:{n}: {parts[1]!r} points outside the sequence folder {path.parent} "
+                "(data.root); expected a path relative to it, such as rgb/<timestamp>.png"
+            )
         names.append(parts[1])
     if not stamps:
         raise DatasetError(f"index file lists no images: {path}")
@@ -54,10 +72,11 @@ def read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
 def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM trajectory `t tx ty tz qx qy qz qw` -> (N,) seconds and (N, 4, 4) float64 camera-to-world.
 
-    Rows with non-finite values are kept as NaN poses so lookups can report them as missing.
+    Rows with non-finite values are kept as NaN poses so lookups can report them as missing; a
+    quaternion whose norm is not 1 (within QUAT_NORM_TOL) is a DatasetError naming file and line.
     """
     rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_text(path).splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         try:
@@ -68,12 +87,18 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise DatasetError(
                 f"{path}:{n}: expected 'timestamp tx ty tz qx qy qz qw', got {line!r}"
             )
+        norm = float(np.linalg.norm(values[4:]))
+        if np.isfinite(values).all() and abs(norm - 1) > QUAT_NORM_TOL:
+            raise DatasetError(
+                f"{path}:{n}: quaternion qx qy qz qw has norm {norm:.4g}, expected a unit "
+                f"quaternion (norm 1 within {QUAT_NORM_TOL:g})"
+            )
         rows.append(values)
     if not rows:
         raise DatasetError(f"trajectory file is empty: {path}")
     data = np.array(rows, dtype=np.float64)
     poses = np.full((len(data), 4, 4), np.nan)
-    ok = np.isfinite(data).all(axis=1) & (np.linalg.norm(data[:, 4:], axis=1) > 0)
+    ok = np.isfinite(data).all(axis=1)
     poses[ok] = np.eye(4)
     poses[ok, :3, :3] = Rotation.from_quat(data[ok, 4:]).as_matrix()  # scipy: scalar-last, as TUM
     poses[ok, :3, 3] = data[ok, 1:4]
@@ -131,20 +156,36 @@ class TUMDataset(RGBDDataset):
         for path in (*self._rgb, *self._depth):
             if not path.is_file():
                 raise DatasetError(f"missing image file: {path}")
-        self._gt: list[np.ndarray | None] | None = None
         gt_path = self.root / "groundtruth.txt"
-        if gt_path.is_file():
-            gt_t, gt_poses = read_tum_trajectory(gt_path)
-            if np.any(np.diff(gt_t) < 0):
-                raise DatasetError(f"{gt_path}: timestamps are not in increasing order")
-            j = _nearest(gt_t, self._stamps)
-            ok = np.abs(gt_t[j] - self._stamps) < self.cfg.max_time_diff
-            self._gt = [
-                gt_poses[jj] if good and np.isfinite(gt_poses[jj]).all() else None
-                for jj, good in zip(j, ok, strict=True)
-            ]
+        self._gt = self._read_gt(gt_path) if gt_path.is_file() else None
         match = _FREIBURG_RE.search(self.root.absolute().name)  # as named, links not followed
         self._freiburg = int(match.group(1)) if match else None
+
+    def _read_gt(self, gt_path: Path) -> list[np.ndarray | None] | None:
+        """Ground truth at each frame's colour timestamp; None where no frame has any.
+
+        The poses are rigid by construction (from unit quaternions, checked when read).
+        """
+        gt_t, gt_poses = read_tum_trajectory(gt_path)
+        if np.any(np.diff(gt_t) < 0):
+            raise DatasetError(f"{gt_path}: timestamps are not in increasing order")
+        j = _nearest(gt_t, self._stamps)
+        ok = (np.abs(gt_t[j] - self._stamps) < self.cfg.max_time_diff) & np.isfinite(
+            gt_poses[j]
+        ).all(axis=(1, 2))
+        if not ok.any():
+            log.warning(
+                "%s covers %.3f-%.3f s but no frame (%.3f-%.3f s) has a pose there within "
+                "data.max_time_diff=%g s: running without ground truth",
+                gt_path,
+                gt_t[0],
+                gt_t[-1],
+                self._stamps[0],
+                self._stamps[-1],
+                self.cfg.max_time_diff,
+            )
+            return None
+        return [gt_poses[jj] if good else None for jj, good in zip(j, ok, strict=True)]
 
     def _raw_len(self) -> int:
         return len(self._stamps)
@@ -164,6 +205,12 @@ class TUMDataset(RGBDDataset):
 
     def _raw_distortion(self) -> list[float] | None:
         return FREIBURG_CAMERAS[self._freiburg][1] if self._freiburg is not None else None
+
+    def _raw_files(self, raw_i: int) -> dict[str, str]:
+        return {
+            "rgb": self._rgb[raw_i].relative_to(self.root).as_posix(),
+            "depth": self._depth[raw_i].relative_to(self.root).as_posix(),
+        }
 
     def _read_images(self, raw_i: int) -> RawImages:
         rgb_path, depth_path = self._rgb[raw_i], self._depth[raw_i]
