@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from neuv_slam.config import Config, ConfigError, load_config, save_config
+from neuv_slam.config import Config, ConfigError, config_to_dict, load_config, save_config
 from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
 from neuv_slam.slam.checkpoint import CheckpointError, load_checkpoint
 from neuv_slam.slam.pipeline import Interrupted, is_complete, run_slam
@@ -26,6 +29,8 @@ from neuv_slam.slam.pipeline import Interrupted, is_complete, run_slam
 __all__ = ["build_parser", "main", "run_slam"]
 
 CONFIG_FILE = "config.yaml"
+# Median depth of frame 0 outside this range (metres) means the depth scale is wrong, not the scene.
+PLAUSIBLE_DEPTH = (0.3, 20.0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,6 +113,8 @@ def _check_device(cfg: Config) -> None:
         ("tracking.device", cfg.tracking.device),
         ("mapping.device", cfg.mapping.device),
     ]:
+        if dev == "mps" and not torch.backends.mps.is_available():
+            raise ConfigError(f"{key}={dev} but torch.backends.mps.is_available() is False")
         if dev is None or not dev.startswith("cuda"):
             continue
         if not torch.cuda.is_available():
@@ -115,6 +122,57 @@ def _check_device(cfg: Config) -> None:
         index = int(dev.partition(":")[2] or 0)
         if index >= torch.cuda.device_count():
             raise ConfigError(f"{key}={dev} but only {torch.cuda.device_count()} CUDA device(s)")
+
+
+def _check_output(out_dir: Path) -> None:
+    """The run folder can be created and written; checked before anything is created."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"output folder {out_dir} is an existing file; expected a folder")
+    existing = next(p for p in (out_dir, *out_dir.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        raise ConfigError(f"cannot create output folder {out_dir}: {existing} is a file")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"cannot write output folder {out_dir}: {existing} is not writable")
+
+
+def _check_resume_data(cfg: Config, run_dir: Path) -> None:
+    """A resumed run reads the same frames: refuse a data.* value that differs from the saved one."""
+    saved = config_to_dict(load_config(run_dir / CONFIG_FILE))["data"]
+    given = config_to_dict(cfg)["data"]
+
+    def leaves(d: dict, prefix: str = "data.") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
+    old, new = leaves(saved), leaves(given)
+    for key in old:
+        if old[key] != new[key]:
+            raise ConfigError(
+                f"--resume cannot change {key} (saved: {old[key]!r}, given: {new[key]!r})"
+            )
+
+
+def _check_first_depth(dataset: RGBDDataset, depth: np.ndarray) -> None:
+    """Frame 0 has valid depth, and its median is in PLAUSIBLE_DEPTH; else a hint at the scale."""
+    files = dataset.frame_files(0)
+    where = f"frame 0 ({dataset.root / files['depth']})" if "depth" in files else "frame 0"
+    valid = depth[depth > 0]
+    if valid.size == 0:
+        raise DatasetError(
+            f"{where} has no valid depth (every pixel 0 or beyond data.max_depth); expected some > 0"
+        )
+    median = float(np.median(valid))
+    lo, hi = PLAUSIBLE_DEPTH
+    if not lo <= median <= hi:
+        # The nearest power-of-ten rescale that brings the median to about 2 m.
+        factor = 10.0 ** round(math.log10(median / 2.0))
+        raise DatasetError(
+            f"{where}: median depth {median:.4g} m, expected {lo:g}-{hi:g} m: check "
+            f"data.depth_scale (raw units per metre, now {dataset.depth_scale:g}); "
+            f"data.depth_scale={dataset.depth_scale * factor:g} would give {median / factor:.3g} m"
+        )
 
 
 def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
@@ -137,19 +195,22 @@ def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
     _check_device(cfg)
     if args.resume:
         out_dir = Path(args.resume)
+        _check_resume_data(cfg, out_dir)
     elif args.output or cfg.output.dir:
         out_dir = Path(args.output or cfg.output.dir)
-        if out_dir.exists() and any(out_dir.iterdir()):
+        if out_dir.is_dir() and any(out_dir.iterdir()):
             raise ConfigError(
                 f"output folder {out_dir} is not empty; choose another or use --resume"
             )
     else:
         out_dir = Path("outputs") / cfg.name / time.strftime("%Y%m%d-%H%M%S")
+    _check_output(out_dir)
     cfg.output.dir = str(out_dir)
     dataset = make_dataset(cfg.data)
     if len(dataset) == 0:
         raise DatasetError(f"{cfg.data.dataset} at {cfg.data.root!r}: no frames after slicing")
-    dataset[0]  # a first frame that loads is part of a valid input
+    # A first frame that loads, with depth at a plausible scale, is part of a valid input.
+    _check_first_depth(dataset, dataset[0].depth)
     return cfg, dataset, out_dir
 
 
