@@ -13,7 +13,6 @@ section here is all it takes to make it loadable, overridable and type-checked.
 from __future__ import annotations
 
 import dataclasses
-import re
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Any, Literal
 import yaml
 
 from neuv_slam import typed_yaml
+from neuv_slam.config_checks import validate
 from neuv_slam.typed_yaml import (
     ConfigError,
     build_dataclass,
@@ -253,122 +253,6 @@ class Config:
 # ---------------------------------------------------------------------------------------------------
 # Validation of values the types alone do not constrain.
 
-_DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?|mps)$")
-
-
-def _validate(cfg: Config) -> None:
-    def check(ok: bool, key: str, expected: str, value: Any) -> None:
-        if not ok:
-            raise ConfigError(f"{key}: expected {expected}, got {value!r}")
-
-    for key, dev in [
-        ("device", cfg.device),
-        ("tracking.device", cfg.tracking.device),
-        ("mapping.device", cfg.mapping.device),
-    ]:
-        if dev is not None:
-            check(bool(_DEVICE_RE.match(dev)), key, "cpu, cuda, cuda:N or mps", dev)
-    check(0 <= cfg.seed < 2**64, "seed", "an integer in [0, 2**64)", cfg.seed)
-    # The name becomes a folder under outputs/: it must stay one folder there.
-    check(
-        ".." not in cfg.name and not re.search(r"[/\\]", cfg.name),
-        "name",
-        "a plain folder name (no '..', no path separator)",
-        cfg.name,
-    )
-    d = cfg.data
-    check(d.start >= 0, "data.start", ">= 0", d.start)
-    check(d.stride >= 1, "data.stride", ">= 1", d.stride)
-    check(d.max_frames == -1 or d.max_frames >= 1, "data.max_frames", "-1 or >= 1", d.max_frames)
-    check(d.downscale >= 1, "data.downscale", ">= 1", d.downscale)
-    for name in ("fx", "fy", "depth_scale"):
-        value = getattr(d, name)
-        check(value is None or value > 0, f"data.{name}", "> 0 or null", value)
-    check(d.max_depth >= 0, "data.max_depth", ">= 0 (0 = keep all)", d.max_depth)
-    check(d.crop_edge >= 0, "data.crop_edge", ">= 0", d.crop_edge)
-    check(d.max_time_diff > 0, "data.max_time_diff", "> 0 seconds", d.max_time_diff)
-    check(
-        d.distortion is None or len(d.distortion) in (4, 5, 8),
-        "data.distortion",
-        "4, 5 or 8 OpenCV coefficients (k1 k2 p1 p2 [k3 ...])",
-        d.distortion,
-    )
-    check(d.prefetch >= 0, "data.prefetch", ">= 0", d.prefetch)
-    s = d.synthetic
-    check(s.n_frames >= 1, "data.synthetic.n_frames", ">= 1", s.n_frames)
-    check(
-        s.width >= 8 and s.height >= 8, "data.synthetic.width/height", ">= 8", (s.width, s.height)
-    )
-    check(0 < s.fov_deg < 180, "data.synthetic.fov_deg", "in (0, 180)", s.fov_deg)
-    check(s.depth_noise >= 0, "data.synthetic.depth_noise", ">= 0", s.depth_noise)
-    check(0 <= s.hole_fraction < 1, "data.synthetic.hole_fraction", "in [0, 1)", s.hole_fraction)
-    check(cfg.map.voxel_size > 0, "map.voxel_size", "> 0 metres", cfg.map.voxel_size)
-    check(cfg.map.point_stride >= 1, "map.point_stride", ">= 1", cfg.map.point_stride)
-    check(cfg.map.initial_capacity >= 1, "map.initial_capacity", ">= 1", cfg.map.initial_capacity)
-    check(cfg.render.step_size > 0, "render.step_size", "> 0", cfg.render.step_size)
-    check(cfg.render.truncation > 0, "render.truncation", "> 0 metres", cfg.render.truncation)
-    check(cfg.render.max_samples >= 1, "render.max_samples", ">= 1", cfg.render.max_samples)
-    check(cfg.render.max_depth > 0, "render.max_depth", "> 0 metres", cfg.render.max_depth)
-    for name in ("feature_dim", "decoder_hidden", "decoder_layers"):
-        value = getattr(cfg.field, name)
-        check(value >= 1, f"field.{name}", ">= 1", value)
-    for section, names in [("tracking", ("iters", "rays")), ("mapping", ("rays", "every"))]:
-        for name in names:
-            value = getattr(getattr(cfg, section), name)
-            check(value >= 1, f"{section}.{name}", ">= 1", value)
-    for name in ("iters", "final_iters"):
-        value = getattr(cfg.mapping, name)
-        check(value >= 0, f"mapping.{name}", ">= 0", value)
-    check(cfg.mapping.window >= 1, "mapping.window", ">= 1", cfg.mapping.window)
-    for name in ("lr_field", "lr_feature", "lr_decoder", "lr_pose"):
-        value = getattr(cfg.mapping, name)
-        check(value >= 0, f"mapping.{name}", ">= 0 (0 = frozen)", value)
-    t = cfg.tracking
-    for name in ("lr", "lr_rot"):
-        check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))
-    check(0 < t.lr_final <= 1, "tracking.lr_final", "in (0, 1]", t.lr_final)
-    check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
-    check(cfg.slam.max_lag >= 1, "slam.max_lag", ">= 1", cfg.slam.max_lag)
-    check(
-        cfg.loss.depth_noise_power >= 0,
-        "loss.depth_noise_power",
-        ">= 0 (0 = off)",
-        cfg.loss.depth_noise_power,
-    )
-    check(cfg.output.mesh_spacing > 0, "output.mesh_spacing", "> 0 metres", cfg.output.mesh_spacing)
-    # The mesh lattice is the dense one (voxel_size / 2) even with map.multires=false; checked here
-    # so a bad pair fails at start-up, not after the whole run.
-    dense = cfg.map.voxel_size / 2
-    steps = round(dense / cfg.output.mesh_spacing)
-    check(
-        steps >= 1 and abs(steps * cfg.output.mesh_spacing - dense) <= 1e-6 * dense,
-        "output.mesh_spacing",
-        f"a divisor of the dense voxel edge map.voxel_size / 2 = {dense:g} m",
-        cfg.output.mesh_spacing,
-    )
-    check(
-        cfg.eval.same_volume_every >= 0,
-        "eval.same_volume_every",
-        ">= 0 (0 = off)",
-        cfg.eval.same_volume_every,
-    )
-    check(cfg.eval.render_every >= 1, "eval.render_every", ">= 1", cfg.eval.render_every)
-    check(
-        cfg.eval.convergence_every_s >= 0,
-        "eval.convergence_every_s",
-        ">= 0 seconds (0 = off)",
-        cfg.eval.convergence_every_s,
-    )
-    # The convergence renders run inside the sequential loop; the two-process pipeline has none
-    # (same_volume_every is allowed there: metrics.json then says "not measured" and why).
-    check(
-        cfg.slam.mode == "sequential" or cfg.eval.convergence_every_s == 0,
-        "eval.convergence_every_s",
-        "0 with slam.mode=multiprocess (the convergence renders exist in sequential mode only)",
-        cfg.eval.convergence_every_s,
-    )
-
-
 # ---------------------------------------------------------------------------------------------------
 # Public entry points.
 
@@ -391,7 +275,7 @@ def _find_preset(name: str, config_path: Path) -> Path:
 def config_from_dict(data: dict, sources: dict[str, str] | None = None) -> Config:
     """Build and validate a Config from a nested dict (missing keys take the schema defaults)."""
     cfg = build_dataclass(Config, data, sources or {})
-    _validate(cfg)
+    validate(cfg)
     return cfg
 
 

@@ -13,7 +13,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "neuv_slam"
 
 # Lowest first; a module may import from its own floor or the ones below it.
 FLOORS = [
-    {"typed_yaml", "config", "geometry"},
+    {"typed_yaml", "config", "config_checks", "geometry"},
     {"datasets"},
     {"map"},
     {"field"},
@@ -32,11 +32,25 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+def _type_checking_only(tree: ast.AST) -> set[ast.AST]:
+    """The nodes under `if TYPE_CHECKING:` (imports for annotations only, never executed)."""
+    skip: set[ast.AST] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
+            for child in node.body:
+                skip |= set(ast.walk(child))
+    return skip
+
+
 def _imports(path: Path) -> set[str]:
-    """The neuv_slam modules (and names in them) a file imports; relative imports are refused."""
+    """The neuv_slam modules (and names in them) a file imports at run time; relative imports are
+    refused."""
     tree = ast.parse(path.read_text(), filename=str(path))
+    skip = _type_checking_only(tree)
     found = set()
     for node in ast.walk(tree):
+        if node in skip:
+            continue
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):

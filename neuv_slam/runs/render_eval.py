@@ -178,19 +178,34 @@ def eval_rendering(
             text = f"frame {i}  PSNR {row['psnr']:.2f} dB"
             save_comparison(path, frame, rgb.numpy(), depth.numpy(), text)
 
+    return _summary(per_frame, frames, every, options, k, big_enough, lpips_fn.status)
+
+
+def _summary(
+    per_frame: list[dict],
+    frames: list[int],
+    every: int,
+    options: EvalOptions,
+    k,
+    big: bool,
+    lp: str,
+) -> dict:
+    """The rendering block: means over frames of the per-frame rows, and how they were measured."""
+
     def mean(key: str) -> float | None:
         vals = [r[key] for r in per_frame if r[key] is not None]
         return float(np.mean(vals)) if vals else None
 
-    ms_status = "ok" if big_enough else f"unavailable: images of {k.width}x{k.height} are too small"
     return {
         "psnr": mean("psnr"),
         "ssim": mean("ssim"),
         "ms_ssim": mean("ms_ssim"),
         "lpips": mean("lpips"),
         "depth_l1_cm": mean("depth_l1_cm"),
-        "ms_ssim_status": ms_status,
-        "lpips_status": lpips_fn.status,
+        "ms_ssim_status": "ok"
+        if big
+        else f"unavailable: images of {k.width}x{k.height} are too small",
+        "lpips_status": lp,
         "every": every,
         "keyframes": "excluded" if options.no_keyframes else "included",
         "mask_invalid_depth": bool(options.mask_invalid_depth),
