@@ -264,3 +264,30 @@ def test_query_points_uses_map_ownership():
     torch.testing.assert_close(sdf[:2], q[:2] @ torch.tensor([0.2, -0.3, 0.5]) - 0.01)
     assert bool((sdf[2:] == 0).all()) and bool((rgb[2:] == 0).all())
     assert bool((rgb[:2] > 0).all())
+
+
+def test_initial_values_come_from_the_fields_generator():
+    """Decoder weights and new features are drawn from the field's own generator: the same seed
+    gives the same field, another seed another one, and torch's global random state is left alone."""
+    before = torch.get_rng_state()
+
+    def build(seed: int) -> VoxelField:
+        f = VoxelField(initial_capacity=8, generator=torch.Generator().manual_seed(seed))
+        f.ensure_capacity(20)  # growth draws the new rows' features
+        return f
+
+    a, b, c = build(3), build(3), build(4)
+    assert torch.equal(torch.get_rng_state(), before)
+    for (name, pa), pb, pc in zip(
+        a.named_parameters(), b.parameters(), c.parameters(), strict=True
+    ):
+        assert torch.equal(pa, pb), name
+        if name != "sdf_raw":  # zeros whatever the seed
+            assert not torch.equal(pa, pc), name
+    # nn.Linear's default scheme: weights and bias uniform within +-1/sqrt(fan_in).
+    for layer in a.decoder.net:
+        if isinstance(layer, torch.nn.Linear):
+            bound = 1 / layer.in_features**0.5
+            w, bias = layer.weight.detach().abs().max(), layer.bias.detach().abs().max()
+            assert 0.8 * bound < float(w) <= bound and float(bias) <= bound
+    assert 0.005 < float(a.feat.detach().std()) < 0.015  # feat_init_std = 0.01

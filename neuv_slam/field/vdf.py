@@ -15,6 +15,7 @@ decoding the interpolated feature with a small MLP. Geometry has no network.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Literal
@@ -37,6 +38,18 @@ _ACTIVATIONS = ("post", "pre", "none")
 _ATANH_LIMIT = 1.0 - 1e-5
 
 
+def _linear(n_in: int, n_out: int, gen: torch.Generator) -> nn.Linear:
+    """nn.Linear with its default initialisation (kaiming-uniform weights with a = sqrt(5), bias
+    uniform in +-1/sqrt(n_in)) drawn from gen; built on the meta device so that nothing is drawn
+    from the global random state."""
+    layer = nn.Linear(n_in, n_out, device="meta").to_empty(device="cpu")
+    with torch.no_grad():
+        nn.init.kaiming_uniform_(layer.weight, a=math.sqrt(5), generator=gen)
+        bound = 1.0 / math.sqrt(n_in)
+        nn.init.uniform_(layer.bias, -bound, bound, generator=gen)
+    return layer
+
+
 class ColorDecoder(nn.Module):
     """Colour MLP G: feature (N, F) -> RGB (N, 3) in [0, 1].
 
@@ -44,7 +57,15 @@ class ColorDecoder(nn.Module):
     layer, followed by a sigmoid.
     """
 
-    def __init__(self, feature_dim: int = 16, hidden: int = 32, layers: int = 3) -> None:
+    def __init__(
+        self,
+        feature_dim: int = 16,
+        hidden: int = 32,
+        layers: int = 3,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        """generator: a CPU generator for the initial weights (nn.Linear's default scheme), so
+        that they do not depend on, nor advance, torch's global random state."""
         super().__init__()
         if feature_dim < 1 or hidden < 1 or layers < 1:
             raise ValueError(
@@ -53,8 +74,9 @@ class ColorDecoder(nn.Module):
             )
         widths = [feature_dim] + [hidden] * (layers - 1) + [3]
         mods: list[nn.Module] = []
+        gen = torch.Generator().manual_seed(0) if generator is None else generator
         for i in range(layers):
-            mods.append(nn.Linear(widths[i], widths[i + 1]))
+            mods.append(_linear(widths[i], widths[i + 1], gen))
             if i < layers - 1:
                 mods.append(nn.ReLU())
         self.net = nn.Sequential(*mods)
@@ -88,7 +110,10 @@ class VoxelField(nn.Module):
         dtype: torch.dtype = torch.float32,
         feat_init_std: float = 1e-2,
         sparse_grad: bool = False,
+        generator: torch.Generator | None = None,
     ) -> None:
+        """generator: the CPU generator every random initial value is drawn from (decoder weights,
+        the features of new rows); default: a fresh one seeded with 0."""
         super().__init__()
         if activation not in _ACTIVATIONS:
             raise ValueError(
@@ -100,11 +125,10 @@ class VoxelField(nn.Module):
         self.feature_dim = feature_dim
         self.sparse_grad = sparse_grad
         self.feat_init_std = feat_init_std
+        self.gen = torch.Generator().manual_seed(0) if generator is None else generator
+        self.decoder = ColorDecoder(feature_dim, hidden, layers, self.gen).to(device, dtype)
         self.sdf_raw = nn.Parameter(torch.zeros(initial_capacity, 1, device=device, dtype=dtype))
-        self.feat = nn.Parameter(
-            feat_init_std * torch.randn(initial_capacity, feature_dim, device=device, dtype=dtype)
-        )
-        self.decoder = ColorDecoder(feature_dim, hidden, layers).to(device=device, dtype=dtype)
+        self.feat = nn.Parameter(self._new_features(initial_capacity, device, dtype))
 
     @property
     def capacity(self) -> int:
@@ -139,14 +163,14 @@ class VoxelField(nn.Module):
             self.sdf_raw, capacity, lambda n, p: p.new_zeros(n, 1), optimizer
         )
         self.feat = grow_parameter(
-            self.feat,
-            capacity,
-            lambda n, p: (
-                self.feat_init_std * torch.randn(n, p.shape[1], device=p.device, dtype=p.dtype)
-            ),
-            optimizer,
+            self.feat, capacity, lambda n, p: self._new_features(n, p.device, p.dtype), optimizer
         )
         return True
+
+    def _new_features(self, n: int, device: torch.device | str, dtype: torch.dtype) -> torch.Tensor:
+        """(n, F) initial colour features, N(0, feat_init_std^2), drawn from the field's generator."""
+        x = torch.randn(n, self.feature_dim, generator=self.gen, dtype=dtype)
+        return (self.feat_init_std * x).to(device)
 
     def _check_query(
         self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None

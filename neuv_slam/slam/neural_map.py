@@ -23,6 +23,9 @@ from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
 
+# The field's generator is seeded with seed + this; the tracker's with seed, the mapper's seed + 1.
+FIELD_SEED_OFFSET = 2
+
 
 @dataclass
 class RayRender:
@@ -62,6 +65,7 @@ class NeuralMap:
             initial_capacity=cfg.map.initial_capacity,
             device=device,
             sparse_grad=cfg.mapping.vertex_optimizer == "sparse_adam",
+            generator=torch.Generator().manual_seed(cfg.seed + FIELD_SEED_OFFSET),
         )
         return cls(hmv, field, cfg.render, cfg.field.sdf_init)
 

@@ -90,7 +90,6 @@ class SlamSystem:
     def __init__(self, cfg: Config, device: torch.device | str) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
-        torch.manual_seed(cfg.seed)
         self.nmap = NeuralMap.build(cfg, self.device)
         self.tracker = Tracker(cfg.tracking, cfg.loss, cfg.seed)
         self.mapper = Mapper(self.nmap, cfg.mapping, cfg.map, cfg.loss, cfg.seed)
@@ -177,7 +176,7 @@ class SlamSystem:
             "last": self._last,
             "prev": self._prev,
             "frames_done": self.frames_done,
-            "torch_rng": torch.get_rng_state(),
+            "field_gen": self.nmap.field.gen.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -189,4 +188,4 @@ class SlamSystem:
         self.tracking_ms = list(state["tracking_ms"])
         self._last, self._prev = state["last"], state["prev"]
         self.frames_done = state["frames_done"]
-        torch.set_rng_state(state["torch_rng"])
+        self.nmap.field.gen.set_state(state["field_gen"])
