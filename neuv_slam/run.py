@@ -23,7 +23,13 @@ import torch
 
 from neuv_slam.config import Config, ConfigError, config_to_dict, load_config, save_config
 from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
-from neuv_slam.runs.folder import CheckpointError, Interrupted, is_complete, load_checkpoint
+from neuv_slam.runs.folder import (
+    CheckpointError,
+    Interrupted,
+    RunFailed,
+    is_complete,
+    load_checkpoint,
+)
 from neuv_slam.runs.runner import run_slam
 
 __all__ = ["build_parser", "main", "run_slam"]
@@ -241,6 +247,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Interrupted as e:
         print(f"interrupted: {e}", file=sys.stderr)
         return 130
+    except RunFailed as e:  # outputs so far and a checkpoint are written: resumable
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     except RuntimeError as e:  # e.g. a failed tracker/mapper process
         print(f"error: {e}\n(run folder {out_dir} left unfinished)", file=sys.stderr)
         return 1

@@ -59,15 +59,18 @@ def test_same_seed_gives_identical_run(tmp_path_factory, cache, reference):
 
 
 @pytest.mark.slow
-def test_sigint_leaves_checkpoint_and_resume_completes_identically(tmp_path, cache, reference):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_leaves_checkpoint_and_resume_completes_identically(
+    tmp_path, cache, reference, sig
+):
     out = tmp_path / "run"
     env = sf.cli_env()
     proc = sf.start_cli(sf.cli_args(cache, out), env, tmp_path / "first")
     sf.wait_for_log(out / "log.txt", r"^.* frame 8: ", proc, timeout=120)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     code, err = sf.finish(proc, tmp_path / "first", timeout=60)
     assert code == 130, err
-    assert "interrupted: stopped after" in err and "Traceback" not in err
+    assert f"interrupted: interrupted ({sig.name})" in err and "Traceback" not in err
     metrics = json.loads((out / "metrics.json").read_text())
     done = sf.final_state(out)["frames_done"]
     assert 9 <= done < sf.N_FRAMES, "the run went on long after SIGINT"

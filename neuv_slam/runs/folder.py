@@ -47,6 +47,7 @@ __all__ = [
     "TRAJ_GT_TUM",
     "CheckpointError",
     "Interrupted",
+    "RunFailed",
     "RunState",
     "is_complete",
     "load_checkpoint",
@@ -69,7 +70,12 @@ PLOTS = "plots"
 
 
 class Interrupted(RuntimeError):
-    """The run was stopped by SIGINT after writing its partial outputs and checkpoint."""
+    """The run was stopped by SIGINT or SIGTERM after writing its partial outputs and checkpoint."""
+
+
+class RunFailed(RuntimeError):
+    """The run stopped on an error after writing its outputs so far and a checkpoint: the message
+    names the frame, its files and the cause, and says how to continue (`--resume`)."""
 
 
 def read_metrics(run_dir: Path) -> dict:

@@ -58,6 +58,7 @@ from neuv_slam.config import Config, ConfigError
 from neuv_slam.datasets.base import RGBDDataset
 from neuv_slam.runs.folder import CHECKPOINT, Interrupted, load_checkpoint, merge_metrics
 from neuv_slam.runs.outputs import write_run_outputs
+from neuv_slam.runs.signals import StopFlag
 from neuv_slam.runs.workers import (
     FAIL_ENV,
     FAIL_KIND_ENV,
@@ -323,14 +324,20 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
         raise ProcessFailed(
             f"the mapper handed over {system.frames_done} of {len(dataset)} frames without a stop"
         )
+    reason = "interrupted (SIGINT) during the frames"
     if not interrupted:
-        system.finish()
+        with StopFlag() as stop:
+            interrupted = not system.finish(stop)
+        reason = f"interrupted ({stop.signal_name}) during the final refinement"
     wall_s = result["wall_before"] + time.perf_counter() - t0
     merge_metrics(out_dir, {"sync": _sync_metrics(cfg, sup.tracked)})
-    metrics = write_run_outputs(system, dataset, cfg, out_dir, wall_s, complete=not interrupted)
+    stopped = {"reason": reason, "frame": None} if interrupted else None
+    metrics = write_run_outputs(
+        system, dataset, cfg, out_dir, wall_s, not interrupted, stopped=stopped
+    )
     if interrupted:
         raise Interrupted(
-            f"stopped after {system.frames_done} of {len(dataset)} frames; "
+            f"{reason}, {system.frames_done} of {len(dataset)} frames done; "
             f"continue with --resume {out_dir}"
         )
     return metrics

@@ -200,6 +200,21 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
     return psnrs
 
 
+def _timing(system: SlamSystem, wall_s: float) -> dict:
+    n = len(system.traj.indices)
+    return {
+        "tracking_ms_per_iter": float(np.mean(system.tracking_ms)) if system.tracking_ms else None,
+        "mapping_ms_per_iter": float(np.mean(system.mapper.iter_ms))
+        if system.mapper.iter_ms
+        else None,
+        "wall_s": wall_s,
+        "fps": n / wall_s if wall_s > 0 else None,
+        "protocol": "fps = processed frames / wall-clock seconds of the whole run "
+        "(loading, tracking, mapping; outputs excluded); per-iteration times are means of "
+        "perf_counter (CPU) around one optimiser iteration",
+    }
+
+
 def write_run_outputs(
     system: SlamSystem,
     dataset: RGBDDataset,
@@ -208,6 +223,7 @@ def write_run_outputs(
     wall_s: float,
     complete: bool,
     same_volume: dict | None = None,
+    stopped: dict | None = None,
 ) -> dict:
     """Everything of the run-folder contract; metrics.json gets "complete": true only when finished.
 
@@ -215,32 +231,30 @@ def write_run_outputs(
     scripts/eval_run.py's job: they need the GT mesh and take minutes. same_volume: the
     same-training-volume rendering block (sequential mode); the two-process mode does not measure
     it, which metrics.json then says (psnr null) when `eval.same_volume_every` asks for it.
+    stopped: why an incomplete run stopped ({"reason", "frame", "files"}), into metrics.json.
+    The checkpoint is written first, so that a run that stopped on an error stays resumable even if
+    its other outputs cannot be written.
     """
-    retime = cfg.output.retime_trajectory
-    write_trajectories(out_dir, system.traj, retime)
-    plot_trajectory(out_dir / PLOTS / "trajectory.png", system.traj, retime)
     if cfg.output.save_checkpoint or not complete:
         # wall_s: a resumed run's clock continues from it.
         save_checkpoint({**system.state_dict(), "wall_s": wall_s}, out_dir / CHECKPOINT)
-    mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
+    retime = cfg.output.retime_trajectory
     n = len(system.traj.indices)
+    write_trajectories(out_dir, system.traj, retime)
+    if n > 0:
+        plot_trajectory(out_dir / PLOTS / "trajectory.png", system.traj, retime)
+    mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
     metrics: dict = {
         "frames": n,
-        "timing": {
-            "tracking_ms_per_iter": float(np.mean(system.tracking_ms))
-            if system.tracking_ms
-            else None,
-            "mapping_ms_per_iter": float(np.mean(system.mapper.iter_ms))
-            if system.mapper.iter_ms
-            else None,
-            "wall_s": wall_s,
-            "fps": n / wall_s if wall_s > 0 else None,
-            "protocol": "fps = processed frames / wall-clock seconds of the whole run "
-            "(loading, tracking, mapping; outputs excluded); per-iteration times are means of "
-            "perf_counter (CPU) around one optimiser iteration",
-        },
+        "timing": _timing(system, wall_s),
         "memory": memory_metrics(system.nmap),
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
+        "skipped_frames": {
+            "count": len(system.skipped),
+            "frames": system.skipped,
+            "protocol": "frames neither tracked nor mapped (too little valid depth, or no ray "
+            "hitting the map); their pose is the motion model's prediction",
+        },
         "complete": False,
     }
     ate = trajectory_metrics(system.traj, retime)
@@ -255,5 +269,6 @@ def write_run_outputs(
             "run (only the sequential mode does)",
         }
     metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
+    metrics["stopped"] = stopped
     metrics["complete"] = complete
     return merge_metrics(out_dir, metrics)

@@ -1,52 +1,36 @@
 """The sequential run: one process, frame after frame through `SlamSystem.process`, deterministic.
 
-Interruption: Ctrl-C (SIGINT) finishes the frame in progress, then writes the outputs so far and a
-checkpoint, and raises `Interrupted`; `--resume RUN_DIR` loads that checkpoint and continues. A
-resumed run ends in the same state as an uninterrupted one (all RNG and optimiser state is in the
-checkpoint).
+Stopping: Ctrl-C (SIGINT) or SIGTERM finishes the frame (or refinement step) in progress, then
+writes the outputs so far and a checkpoint, marks metrics.json incomplete with the reason, and
+raises `Interrupted`; `--resume RUN_DIR` loads that checkpoint and continues, to the same end state
+as an uninterrupted run (all RNG and optimiser state is in the checkpoint). An error while a frame
+is processed (a corrupt image, a frame of another size, ...) does the same and raises `RunFailed`
+naming the frame and its files: the frame is not booked, so once the file is fixed `--resume`
+processes it again (a frame that failed during mapping may have left part of its update in the
+map). A frame without usable depth is not an error: it is skipped (SlamSystem.track).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
 from neuv_slam.config import Config
 from neuv_slam.datasets.base import RGBDDataset
-from neuv_slam.runs.folder import CHECKPOINT, Interrupted, load_checkpoint
+from neuv_slam.runs.folder import CHECKPOINT, Interrupted, RunFailed, load_checkpoint
 from neuv_slam.runs.monitors import Convergence, SameVolume
 from neuv_slam.runs.outputs import trajectory_metrics, write_run_outputs
+from neuv_slam.runs.signals import StopFlag
 from neuv_slam.slam.system import SlamSystem
 
 __all__ = ["run_sequential"]
 
 log = logging.getLogger("neuv_slam")
-
-
-class _StopFlag:
-    """SIGINT sets a flag checked between frames instead of raising in the middle of an update."""
-
-    def __init__(self) -> None:
-        self.set = False
-        self._old = None
-
-    def __enter__(self) -> _StopFlag:
-        def handler(signum, frame):
-            if self.set:  # a second Ctrl-C aborts at once
-                raise KeyboardInterrupt
-            self.set = True
-            log.warning("SIGINT: stopping after this frame, then writing outputs and a checkpoint")
-
-        self._old = signal.signal(signal.SIGINT, handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        signal.signal(signal.SIGINT, self._old)
 
 
 class _Clock:
@@ -87,8 +71,74 @@ def _progress(system: SlamSystem, cfg: Config, i: int, done: int, clock: _Clock)
     return post
 
 
+@dataclass
+class _Stop:
+    """Why a run ended before its last step: for metrics.json and the one line the user sees."""
+
+    reason: str
+    frame: int | None = None  # the frame being processed (None: between frames, or refining)
+    error: Exception | None = None
+
+    def metrics(self, dataset: RGBDDataset) -> dict:
+        out: dict = {"reason": self.reason, "frame": self.frame}
+        if self.frame is not None and self.frame < len(dataset):
+            out["files"] = dataset.frame_files(self.frame)
+        return out
+
+
+def _process_frames(
+    system: SlamSystem,
+    dataset: RGBDDataset,
+    cfg: Config,
+    clock: _Clock,
+    monitors: tuple[SameVolume, Convergence | None],
+    stop: StopFlag,
+) -> _Stop | None:
+    """The frame loop; returns why it stopped early, or None once every frame is processed."""
+    same_volume, convergence = monitors
+    start = system.frames_done
+    bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
+    frames = dataset.frames(cfg.data.prefetch, start)
+    with contextlib.closing(frames), contextlib.closing(bar):
+        for i in range(start, len(dataset)):
+            if stop.set:
+                return _Stop(f"interrupted ({stop.signal_name}) before frame {i}")
+            try:
+                frame = next(frames)
+                system.process(frame)
+                clock.pause(same_volume.maybe_render(system, frame))
+                if convergence is not None:
+                    clock.pause(convergence.maybe_render(system, clock.run_s()))
+            except Exception as e:  # the run folder keeps what was done before this frame
+                log.exception("frame %d failed", i)
+                return _Stop(f"frame {i}: {_one_line(e)}", i, e)
+            _log_frame(system, i)
+            bar.set_postfix(_progress(system, cfg, i, i + 1 - start, clock))
+            bar.update(1)
+    return None
+
+
+def _one_line(e: Exception) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _finish(system: SlamSystem, stop: StopFlag) -> _Stop | None:
+    """The final refinement; returns why it stopped early, or None once it is done."""
+    try:
+        if system.finish(stop):
+            return None
+    except Exception as e:
+        log.exception("the final refinement failed")
+        return _Stop(f"final refinement: {_one_line(e)}", None, e)
+    return _Stop(f"interrupted ({stop.signal_name}) during the final refinement")
+
+
 def run_sequential(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool = False) -> dict:
-    """Process the sequence into `out_dir` (see module docstring). Returns metrics.json's content."""
+    """Process the sequence into `out_dir` (see module docstring). Returns metrics.json's content.
+
+    Raises Interrupted after SIGINT / SIGTERM and RunFailed after an error, each once the outputs
+    so far and a checkpoint are written (the folder is then resumable).
+    """
     device = cfg.mapping.device or cfg.device
     system = SlamSystem(cfg, device)
     wall_before = 0.0
@@ -96,43 +146,32 @@ def run_sequential(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: boo
         state = load_checkpoint(out_dir / CHECKPOINT, device)
         system.load_state_dict(state)
         wall_before = float(state.get("wall_s", 0.0))
-    start = system.frames_done
     clock = _Clock(wall_before)
     convergence = None
     if cfg.eval.convergence_every_s > 0:
         convergence = Convergence(cfg, dataset, out_dir, wall_before)
     same_volume = SameVolume(cfg, out_dir, resume)
-    interrupted = False
-    bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
-    frames = dataset.frames(cfg.data.prefetch, start)
-    with _StopFlag() as stop, contextlib.closing(frames):
-        for i, frame in enumerate(frames, start):
-            system.process(frame)
-            clock.pause(same_volume.maybe_render(system, frame))
-            _log_frame(system, i)
-            if convergence is not None:
-                clock.pause(convergence.maybe_render(system, clock.run_s()))
-            bar.set_postfix(_progress(system, cfg, i, i + 1 - start, clock))
-            bar.update(1)
-            if stop.set and i + 1 < len(dataset):
-                interrupted = True
-                break
-    bar.close()
-    if not interrupted:
-        system.finish()
-    wall_s = clock.run_s()
+    with StopFlag() as stop:
+        stopped = _process_frames(system, dataset, cfg, clock, (same_volume, convergence), stop)
+        if stopped is None:
+            stopped = _finish(system, stop)
     metrics = write_run_outputs(
         system,
         dataset,
         cfg,
         out_dir,
-        wall_s,
-        not interrupted,
+        clock.run_s(),
+        stopped is None,
         same_volume.metrics() if same_volume.every > 0 else None,
+        stopped=None if stopped is None else stopped.metrics(dataset),
     )
-    if interrupted:
-        raise Interrupted(
-            f"stopped after {system.frames_done} of {len(dataset)} frames; "
-            f"continue with --resume {out_dir}"
-        )
-    return metrics
+    if stopped is None:
+        return metrics
+    done = f"{system.frames_done} of {len(dataset)} frames done"
+    if stopped.error is None:
+        raise Interrupted(f"{stopped.reason}, {done}; continue with --resume {out_dir}")
+    files = ", ".join(stopped.metrics(dataset).get("files", {}).values())
+    raise RunFailed(
+        f"{stopped.reason}{f' ({files})' if files else ''}; {done}, outputs so far and a "
+        f"checkpoint written: fix the cause, then continue with --resume {out_dir}"
+    ) from stopped.error

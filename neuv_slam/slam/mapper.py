@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -91,6 +92,29 @@ def _set_rates(opts: list[torch.optim.Optimizer], base: list[list[float]], scale
             group["lr"] = lr * scale
 
 
+def _paused_state(paused: dict | None) -> dict | None:
+    """A paused refinement as tensors and plain containers (for the checkpoint)."""
+    if paused is None:
+        return None
+    opt = paused["pose_opt"]
+    return {
+        "iters": paused["iters"],
+        "done": paused["done"],
+        "xis": [xi.detach().clone() for xi in paused["xis"]],
+        "pose_opt": None if opt is None else opt.state_dict(),
+    }
+
+
+def _load_paused(state: dict | None, device: torch.device, cfg: MappingConfig) -> dict | None:
+    if state is None:
+        return None
+    xis = [xi.to(device).requires_grad_(True) for xi in state["xis"]]
+    opt = torch.optim.Adam(xis, lr=cfg.lr_pose) if xis else None
+    if opt is not None:
+        opt.load_state_dict(state["pose_opt"])
+    return {"iters": state["iters"], "done": state["done"], "xis": xis, "pose_opt": opt}
+
+
 def concat_rays(batches: list[RayBatch]) -> RayBatch:
     return RayBatch(
         *(torch.cat([getattr(b, f) for b in batches]) for f in RayBatch.__dataclass_fields__)
@@ -125,6 +149,7 @@ class Mapper:
         self.frames_since_kf = 0
         self.iter_ms: list[float] = []
         self.optimizers = field_optimizers(self.nmap.field, self.cfg)
+        self._paused: dict | None = None  # a refinement stopped midway (refine_keyframes)
 
     def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
         h, w = frame.depth.shape
@@ -212,7 +237,7 @@ class Mapper:
             pose_opt.step()
         self.iter_ms.append((time.perf_counter() - t0) * 1000)
 
-    def refine_keyframes(self, iters: int) -> None:
+    def refine_keyframes(self, iters: int, stop: Callable[[], bool] = lambda: False) -> bool:
         """Global refinement after the last frame: `iters` steps of the field and of every keyframe
         pose but the first, each on `mapping.rays` rays spread evenly over all keyframes.
 
@@ -220,18 +245,22 @@ class Mapper:
         whole map to all of them at once, before the mesh is extracted. The trajectory keeps the
         poses the frames were given online. The rates follow `refinement_lr_scale`; the optimisers
         get their own rates back afterwards.
+
+        stop() is asked before every step: when it says so the refinement pauses, its progress
+        (step, pose updates, their optimiser) kept in `state_dict`, and returns False; called again
+        (after a resume) it continues where it paused, to the same end. Returns True once done.
         """
         if iters <= 0 or not self.keyframes:
-            return
-        device = self.nmap.device
-        n_posed = len(self.keyframes) - 1 if self.cfg.refine_poses else 0
-        xis = [torch.zeros(6, device=device, requires_grad=True) for _ in range(n_posed)]
-        pose_opt = torch.optim.Adam(xis, lr=self.cfg.lr_pose) if xis else None
+            return True
+        xis, pose_opt, start = self._refinement(iters)
         per = max(1, self.cfg.rays // len(self.keyframes))
         opts = [*self.optimizers, *([pose_opt] if pose_opt is not None else [])]
         base_lr = [[g["lr"] for g in opt.param_groups] for opt in opts]
         try:
-            for it in range(iters):
+            for it in range(start, iters):
+                if stop():
+                    self._paused = {"iters": iters, "done": it, "xis": xis, "pose_opt": pose_opt}
+                    return False
                 t0 = time.perf_counter()
                 _set_rates(opts, base_lr, refinement_lr_scale(it, iters))
                 batches = []
@@ -241,9 +270,23 @@ class Mapper:
                 self._iterate(batches, pose_opt, t0)
         finally:  # an interrupted refinement must not leave decayed rates in the checkpoint
             _set_rates(opts, base_lr, 1.0)
+        self._paused = None
         with torch.no_grad():
             for kf, xi in zip(self.keyframes[1:], xis, strict=False):
                 kf.c2w = retract_pose(kf.c2w, xi)
+        return True
+
+    def _refinement(self, iters: int) -> tuple[list[torch.Tensor], torch.optim.Adam | None, int]:
+        """Pose updates, their optimiser and the first step: fresh, or those of a paused
+        refinement of the same length."""
+        paused = self._paused
+        if paused is not None and paused["iters"] == iters:
+            return paused["xis"], paused["pose_opt"], paused["done"]
+        device = self.nmap.device
+        n_posed = len(self.keyframes) - 1 if self.cfg.refine_poses else 0
+        xis = [torch.zeros(6, device=device, requires_grad=True) for _ in range(n_posed)]
+        pose_opt = torch.optim.Adam(xis, lr=self.cfg.lr_pose) if xis else None
+        return xis, pose_opt, 0
 
     def _is_keyframe(self, coverage: float) -> bool:
         if self.frames_since_kf >= self.cfg.keyframe_interval:
@@ -260,6 +303,7 @@ class Mapper:
             "optimizers": [opt.state_dict() for opt in self.optimizers],
             "gen": self.gen.get_state(),
             "iter_ms": list(self.iter_ms),
+            "paused_refinement": _paused_state(self._paused),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -281,3 +325,4 @@ class Mapper:
             opt.load_state_dict(saved)
         self.gen.set_state(state["gen"])
         self.iter_ms = list(state["iter_ms"])
+        self._paused = _load_paused(state.get("paused_refinement"), self.nmap.device, self.cfg)

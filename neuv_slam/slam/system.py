@@ -10,6 +10,7 @@ process runs `track` (moving its motion model on with `advance`) and the mapper 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,9 +23,13 @@ from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, frame_to_device
 from neuv_slam.slam.tracker import Tracker, TrackResult, predict_pose
 
-__all__ = ["SlamSystem", "Trajectory", "initial_pose"]
+__all__ = ["MIN_VALID_DEPTH_FRACTION", "SlamSystem", "Trajectory", "initial_pose"]
 
 log = logging.getLogger("neuv_slam")
+
+# A frame with valid depth at fewer pixels than this is not tracked nor mapped (a covered lens,
+# a sensor glitch): its pose is the motion model's prediction.
+MIN_VALID_DEPTH_FRACTION = 0.01
 
 
 @dataclass
@@ -98,6 +103,9 @@ class SlamSystem:
         self._last: torch.Tensor | None = None
         self._prev: torch.Tensor | None = None
         self.frames_done = 0
+        self.skipped: list[
+            dict
+        ] = []  # {"frame", "reason"} of the frames neither tracked nor mapped
 
     def to_device(self, frame: Frame) -> FrameData:
         return frame_to_device(frame, self.device, self.cfg.map.canny_low, self.cfg.map.canny_high)
@@ -106,16 +114,24 @@ class SlamSystem:
         """The whole per-frame algorithm: track, map if due, record. Returns the final c2w (4, 4)."""
         fd = self.to_device(frame)
         res = self.track(fd)
-        c2w = self.map(fd, res.c2w) if self.mapping_due else res.c2w
-        self.record(frame, c2w, res.iter_ms)
+        c2w = res.c2w
+        if self.mapping_due and res.skipped is None:
+            c2w = self.map(fd, c2w)
+        self.record(frame, c2w, res.iter_ms, res.skipped)
         return c2w
 
     def track(self, frame: FrameData) -> TrackResult:
         """The frame's pose: the anchor (initial_pose) before any frame was booked, else tracked
-        against the map from the motion model's guess (tracking.motion)."""
+        against the map from the motion model's guess (tracking.motion). A frame without enough
+        valid depth (MIN_VALID_DEPTH_FRACTION), or whose rays all miss the map, is skipped: its
+        pose is the prediction and `skipped` says why."""
         if self._last is None:
             return TrackResult(initial_pose(frame).to(self.device), float("nan"), 0, [])
         guess = predict_pose(self._last, self._prev, self.cfg.tracking.motion)
+        n_valid, n_pixels = int(frame.valid.sum()), frame.valid.numel()
+        if n_valid < MIN_VALID_DEPTH_FRACTION * n_pixels:
+            reason = f"valid depth at {n_valid} of {n_pixels} pixels"
+            return TrackResult(guess[0], float("nan"), 0, [], reason)
         return self.tracker.track(self.nmap, frame, guess)
 
     @property
@@ -128,9 +144,19 @@ class SlamSystem:
         refined it."""
         return self.mapper.step(frame, c2w)
 
-    def record(self, frame: Frame, c2w: torch.Tensor, tracking_ms: list[float]) -> None:
+    def record(
+        self,
+        frame: Frame,
+        c2w: torch.Tensor,
+        tracking_ms: list[float],
+        skipped: str | None = None,
+    ) -> None:
         """Book a finished frame with its final pose c2w (4, 4) and the times of its tracking
-        iterations: the motion model, the trajectory, the frame count (checkpoints resume from it)."""
+        iterations: the motion model, the trajectory, the frame count (checkpoints resume from it);
+        skipped: why it was neither tracked nor mapped (TrackResult.skipped), if it was not."""
+        if skipped is not None:
+            log.warning("frame %d skipped (%s): kept the predicted pose", frame.index, skipped)
+            self.skipped.append({"frame": frame.index, "reason": skipped})
         self.advance(c2w)
         self.traj.append(frame, c2w, frame.c2w_gt)
         self.tracking_ms.extend(tracking_ms)
@@ -147,14 +173,15 @@ class SlamSystem:
         self._last = last.detach().to(self.device)
         self._prev = None if prev is None else prev.detach().to(self.device)
 
-    def finish(self) -> None:
-        """After the last frame: the global refinement over all keyframes (mapping.final_iters)."""
+    def finish(self, stop: Callable[[], bool] = lambda: False) -> bool:
+        """After the last frame: the global refinement over all keyframes (mapping.final_iters).
+        Returns False if stop() paused it (Mapper.refine_keyframes; finish again to go on)."""
         n = self.cfg.mapping.final_iters
         if n > 0:
             log.info(
                 "final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes)
             )
-        self.mapper.refine_keyframes(n)
+        return self.mapper.refine_keyframes(n, stop)
 
     @property
     def last_pose(self) -> torch.Tensor | None:
@@ -177,6 +204,7 @@ class SlamSystem:
             "prev": self._prev,
             "frames_done": self.frames_done,
             "field_gen": self.nmap.field.gen.get_state(),
+            "skipped": list(self.skipped),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -189,3 +217,4 @@ class SlamSystem:
         self._last, self._prev = state["last"], state["prev"]
         self.frames_done = state["frames_done"]
         self.nmap.field.gen.set_state(state["field_gen"])
+        self.skipped = list(state["skipped"])

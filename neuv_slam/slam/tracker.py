@@ -21,6 +21,9 @@ class TrackResult:
     loss: float  # its loss
     iters: int  # iterations run (early stop may end before cfg.iters)
     iter_ms: list[float] = field(default_factory=list)
+    # Why the frame could not be tracked (then c2w is the predicted pose and the frame must not be
+    # integrated), None when it was.
+    skipped: str | None = None
 
 
 def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) -> torch.Tensor:
@@ -84,8 +87,8 @@ class Tracker:
                 c2w = retract_pose(c2w0, xi, pivot)
                 rays = make_rays(frame, u, v, c2w)
                 loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
-                if rr.kept.numel() == 0:
-                    raise RuntimeError(f"frame {frame.index}: no ray hits the map while tracking")
+                if rr.kept.numel() == 0:  # e.g. a covered lens: nothing to track against
+                    return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
                 value = float(loss.detach())
                 if value < best_loss:
                     best_loss, best = value, c2w.detach().clone()
