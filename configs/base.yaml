@@ -65,7 +65,8 @@ mapping:
   lr_pose: 0.001
   color_loss: mse        # l1: Vox-Fusion's colour term (tracking keeps l1); see config.py
   first_iters: 100
-  final_iters: 1500     # global refinement over all keyframes after the last frame (not in the paper)
+  final_iters: 1500     # global refinement over all keyframes after the last frame (not in the paper),
+  final_visits: 76      # at most, and fewer for few keyframes (config.py)
   every: 1
   window: 4
   keyframe_policy: overlap

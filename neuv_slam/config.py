@@ -162,6 +162,14 @@ class TrackingConfig:
     # stop when an iteration moves the pose by less than this in every se(3) coordinate
     # (metres of translation, radians of rotation)
     early_stop: float = 1e-5
+    # Loss of tracking (slam.guard): a frame is implausible when its final loss exceeds this many
+    # times the running median (0 = off), when fewer than min_hits of its rays hit the map, or when
+    # tracking moved it more than max_step_m / max_step_deg; it is retried from the other start
+    # candidates, then kept at the prediction and neither mapped nor made a keyframe.
+    lost_loss_factor: float = 8.0
+    min_hits: float = 0.2
+    max_step_m: float = 0.5
+    max_step_deg: float = 45.0
     device: str | None = None  # tracker device (None = top-level device)
 
 
@@ -183,11 +191,15 @@ class MappingConfig:
     # docs/results.md, "Colour term of mapping".
     color_loss: Literal["mse", "l1"] = "mse"
     first_iters: int = 100  # iterations on the first frame
-    # Global refinement after the last frame: iterations over all keyframes, their poses (but the
-    # first) refined with the map, rates decaying (Mapper.refine_keyframes; not in the paper, 0 =
-    # off). It over-fits the keyframes' kept pixels on small images: lower it there
-    # (docs/results.md). Its cost is fixed: about 3 min on this 2-core CPU at 1200x680.
+    # Global refinement after the last frame: at most this many iterations over all keyframes,
+    # their poses (but the first) refined with the map, rates decaying (Mapper.refine_keyframes;
+    # not in the paper, 0 = off). It over-fits the keyframes' kept pixels on small images: lower it
+    # there (docs/results.md).
     final_iters: int = 1500
+    # ... and only as many as draw each kept keyframe pixel this many times on average, so a short
+    # run (few keyframes) refines briefly (Mapper.refinement_steps; 0 = always final_iters). 76
+    # leaves the runs of docs/results.md at their cap (built-in scene, Replica and TUM excerpts).
+    final_visits: float = 76.0
     every: int = 1  # map every n-th tracked frame
     window: int = 4  # keyframes optimised with the current frame
     keyframe_policy: Literal["interval", "overlap"] = "overlap"  # how keyframes are chosen

@@ -97,6 +97,12 @@ def _optimisation(cfg: Config) -> None:
         value = getattr(cfg.mapping, name)
         check(value >= 0, f"mapping.{name}", ">= 0", value)
     check(cfg.mapping.window >= 1, "mapping.window", ">= 1", cfg.mapping.window)
+    check(
+        cfg.mapping.final_visits >= 0,
+        "mapping.final_visits",
+        ">= 0 (0 = always final_iters)",
+        cfg.mapping.final_visits,
+    )
     for name in ("lr_field", "lr_feature", "lr_decoder", "lr_pose"):
         value = getattr(cfg.mapping, name)
         check(value >= 0, f"mapping.{name}", ">= 0 (0 = frozen)", value)
@@ -105,6 +111,12 @@ def _optimisation(cfg: Config) -> None:
         check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))
     check(0 < t.lr_final <= 1, "tracking.lr_final", "in (0, 1]", t.lr_final)
     check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
+    check(
+        t.lost_loss_factor >= 0, "tracking.lost_loss_factor", ">= 0 (0 = off)", t.lost_loss_factor
+    )
+    check(0 <= t.min_hits <= 1, "tracking.min_hits", "in [0, 1]", t.min_hits)
+    for name in ("max_step_m", "max_step_deg"):
+        check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))
     check(cfg.slam.max_lag >= 1, "slam.max_lag", ">= 1", cfg.slam.max_lag)
     check(
         cfg.loss.depth_noise_power >= 0,

@@ -1,7 +1,7 @@
 """Run a config for N frames and write its timing and memory figures as JSON.
 
     python scripts/bench_slam.py configs/tum/fr1_xyz.yaml --frames 144 --preset fast \
-        --set data.root=../shared/data/tum_fr1_xyz_first150 --out bench_slam.json
+        --set data.root=../shared/data/tum_fr1_xyz_first150 --out bench_slam.json [--device cuda]
 
 Several configurations can be compared in one process run (`--variant NAME:KEY=VALUE,KEY=VALUE`), so
 their timings are measured under the same machine load; compare them as ratios.
@@ -37,6 +37,9 @@ def main() -> None:
         help="an extra configuration, measured after the base one",
     )
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    parser.add_argument(
+        "--device", default=None, help="compute device for every run (cpu, cuda, cuda:N)"
+    )
     parser.add_argument("--out", default="bench_slam.json")
     args = parser.parse_args()
     if args.threads > 0:
@@ -48,7 +51,8 @@ def main() -> None:
         variants.append((name, [s for s in sets.split(",") if s]))
     results = []
     for name, extra in variants:
-        overrides = [*args.overrides, f"data.max_frames={args.frames}", *extra]
+        device = [f"device={args.device}"] if args.device else []
+        overrides = [*args.overrides, f"data.max_frames={args.frames}", *device, *extra]
         cfg = load_config(args.config, overrides, args.preset)
         with tempfile.TemporaryDirectory() as tmp:
             metrics = run_slam(cfg, make_dataset(cfg.data), Path(tmp))
@@ -70,6 +74,7 @@ def main() -> None:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "device": cfg.device,
+        "gpu": torch.cuda.get_device_name(cfg.device) if cfg.device.startswith("cuda") else None,
         "config": args.config,
     }
     Path(args.out).write_text(

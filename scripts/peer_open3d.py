@@ -46,7 +46,7 @@ import torch
 from neuv_slam.config import ConfigError, load_config, save_config
 from neuv_slam.datasets import DatasetError, Frame, make_dataset
 from neuv_slam.runs.outputs import trajectory_metrics, write_trajectories
-from neuv_slam.slam.system import Trajectory
+from neuv_slam.slam.trajectory import Trajectory
 
 # Loader overrides giving full-resolution, uncropped frames (the peer's own resolution).
 FULL_RESOLUTION = ["data.downscale=1", "data.crop_edge=0"]

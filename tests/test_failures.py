@@ -117,7 +117,8 @@ def test_a_paused_refinement_resumes_to_the_same_end(tmp_path, make_folder):
 @pytest.mark.slow
 def test_sigint_during_the_refinement_leaves_a_resumable_run(tmp_path, make_folder):
     root = make_folder(n=4)
-    cfg = _config(tmp_path, root).read_text().replace("final_iters: 4", "final_iters: 3000")
+    cfg = _config(tmp_path, root).read_text()
+    cfg = cfg.replace("final_iters: 4", "final_iters: 3000\n  final_visits: 0")
     (tmp_path / "long.yaml").write_text(cfg)
     out = tmp_path / "run"
     env = sf.cli_env()

@@ -158,3 +158,25 @@ def test_mapping_uses_its_colour_loss_and_tracking_l1(tmp_path_factory, monkeypa
     seen.clear()
     system.tracker.track(system.nmap, system.to_device(ds[1]), system.last_pose)
     assert seen and set(seen) == {"l1"}
+
+
+def test_the_refinement_length_follows_the_keyframes_pixels():
+    """mapping.final_visits: steps enough to draw each kept keyframe pixel that often, at most
+    mapping.final_iters; 0 keeps final_iters whatever the keyframes."""
+    from types import SimpleNamespace
+
+    from neuv_slam.config import MappingConfig
+    from neuv_slam.slam.mapper import Mapper
+
+    mapper = Mapper.__new__(Mapper)  # only the keyframes and the config matter here
+    mapper.cfg = MappingConfig(rays=2048, final_iters=1500, final_visits=76.0)
+    kept = int(0.05 * 640 * 480)
+    mapper.keyframes = [SimpleNamespace(u=torch.zeros(kept))]
+    assert mapper.refinement_steps() == 570  # ceil(76 * 15360 / 2048)
+    mapper.keyframes *= 2
+    assert mapper.refinement_steps() == 1140
+    mapper.keyframes *= 4
+    assert mapper.refinement_steps() == 1500  # the cap
+    mapper.cfg.final_visits = 0
+    mapper.keyframes = mapper.keyframes[:1]
+    assert mapper.refinement_steps() == 1500

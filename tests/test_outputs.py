@@ -18,7 +18,7 @@ from neuv_slam.datasets import make_dataset
 from neuv_slam.metrics.trajectory import interpolate_poses, read_matrices, read_tum
 from neuv_slam.runs.outputs import estimate_arrays, trajectory_metrics
 from neuv_slam.runs.runner import run_slam
-from neuv_slam.slam.system import Trajectory
+from neuv_slam.slam.trajectory import Trajectory
 
 
 def _motion(t: np.ndarray) -> np.ndarray:

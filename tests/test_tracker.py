@@ -107,11 +107,13 @@ def test_early_stop(fitted):
     assert res.iters == 1
 
 
-def test_pose_off_the_map_raises_naming_the_frame(fitted):
+def test_pose_off_the_map_is_skipped_at_its_start(fitted):
+    """No ray hits the map (a covered lens, a pose far off): no pose to optimise, so the result
+    says why and keeps the start, which SlamSystem then books without mapping the frame."""
     system, frame = fitted
     far = se3_exp(torch.tensor([100.0, 0, 0, 0, 0, 0])) @ frame.c2w_gt
-    with pytest.raises(RuntimeError, match=f"frame {frame.index}: no ray hits the map"):
-        system.tracker.track(system.nmap, frame, far)
+    res = system.tracker.track(system.nmap, frame, far)
+    assert res.skipped == "no ray hits the map" and torch.equal(res.c2w, far)
 
 
 def test_predict_pose():

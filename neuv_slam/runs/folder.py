@@ -2,7 +2,9 @@
 
     config.yaml                          resolved config (+ git commit, command), written by the CLI
     log.txt                              the run's log
-    traj_est.tum, traj_est.txt           estimate, TUM format and one 4x4 c2w per line
+    traj_est.tum, traj_est.txt           estimate, TUM format and one 4x4 c2w per line: every frame
+                                         re-expressed on its nearest keyframe's refined pose
+    traj_online.tum                      estimate as tracked online (each frame's pose when booked)
     traj_gt.tum                          ground truth of the processed frames, where it exists
     mesh.ply                             coloured marching-cubes mesh
     checkpoint.pt                        everything needed to resume or re-render
@@ -45,6 +47,7 @@ __all__ = [
     "TRAJ_EST_TUM",
     "TRAJ_EST_TXT",
     "TRAJ_GT_TUM",
+    "TRAJ_ONLINE_TUM",
     "CheckpointError",
     "Interrupted",
     "RunFailed",
@@ -62,6 +65,7 @@ LOG = "log.txt"
 TRAJ_EST_TUM = "traj_est.tum"
 TRAJ_EST_TXT = "traj_est.txt"
 TRAJ_GT_TUM = "traj_gt.tum"
+TRAJ_ONLINE_TUM = "traj_online.tum"
 MESH = "mesh.ply"
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.json"

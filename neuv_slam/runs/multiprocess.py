@@ -280,6 +280,18 @@ def _sync_metrics(cfg: Config, tracked: list[dict]) -> dict:
     }
 
 
+def _handed_over(cfg: Config, result: dict, n_frames: int, stopped: bool) -> SlamSystem:
+    """The system rebuilt from the state the mapper handed over (all frames, or fewer after Ctrl-C)."""
+    mapper_dev = cfg.mapping.device or cfg.device
+    system = SlamSystem(cfg, mapper_dev)
+    system.load_state_dict(load_checkpoint(result["state"], mapper_dev))
+    if system.frames_done < n_frames and not stopped:
+        raise ProcessFailed(
+            f"the mapper handed over {system.frames_done} of {n_frames} frames without a stop"
+        )
+    return system
+
+
 def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: bool) -> dict:
     """Run the sequence with a tracker and a mapper process (module docstring); write `out_dir`.
 
@@ -316,14 +328,8 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
     finally:
         sup.close()
         _join(procs)
-    mapper_dev = cfg.mapping.device or cfg.device
-    system = SlamSystem(cfg, mapper_dev)
-    system.load_state_dict(load_checkpoint(result["state"], mapper_dev))
+    system = _handed_over(cfg, result, len(dataset), link.stop.is_set())
     interrupted = system.frames_done < len(dataset)
-    if interrupted and not link.stop.is_set():
-        raise ProcessFailed(
-            f"the mapper handed over {system.frames_done} of {len(dataset)} frames without a stop"
-        )
     reason = "interrupted (SIGINT) during the frames"
     if not interrupted:
         with StopFlag() as stop:

@@ -22,11 +22,13 @@ from neuv_slam.runs.folder import (
     TRAJ_EST_TUM,
     TRAJ_EST_TXT,
     TRAJ_GT_TUM,
+    TRAJ_ONLINE_TUM,
     merge_metrics,
     save_checkpoint,
 )
 from neuv_slam.slam.neural_map import NeuralMap
-from neuv_slam.slam.system import SlamSystem, Trajectory
+from neuv_slam.slam.system import SlamSystem
+from neuv_slam.slam.trajectory import Trajectory, on_keyframes
 
 __all__ = [
     "estimate_arrays",
@@ -38,8 +40,21 @@ __all__ = [
 ]
 
 
-def estimate_arrays(traj: Trajectory, retime: bool) -> tuple[np.ndarray, np.ndarray]:
+# What traj_est.* hold, as metrics.json states it.
+ON_KEYFRAMES = (
+    "each frame re-expressed relative to its nearest keyframe at that keyframe's pose as mapping "
+    "refined it (Co-SLAM's practice; traj_est.tum)"
+)
+
+
+def estimate_arrays(
+    traj: Trajectory, retime: bool, keyframes: dict[int, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) estimated c2w at the frames' (colour) timestamps and (N, 4, 4) GT, NaN where missing.
+
+    keyframes: {frame index: (4, 4) c2w} the keyframes' refined poses: every frame is then
+    re-expressed relative to its nearest keyframe (trajectory.on_keyframes, what traj_est.* hold);
+    None: the poses as tracked online (traj_online.tum).
 
     A tracked pose is the camera's at its depth image's time. With `retime` (output.retime_trajectory)
     the poses are moved to the colour timestamps, at which GT is looked up and which the trajectory
@@ -49,6 +64,8 @@ def estimate_arrays(traj: Trajectory, retime: bool) -> tuple[np.ndarray, np.ndar
     the paper), or where the two times are equal, the poses are as tracked.
     """
     est, gt = traj.arrays()
+    if keyframes:
+        est = on_keyframes(est, traj.indices, keyframes)
     if not _retimes(traj, retime):
         return est, gt
     t_rgb = np.asarray(traj.timestamps, dtype=np.float64)
@@ -70,18 +87,27 @@ def _retimes(traj: Trajectory, retime: bool) -> bool:
     return retime and len(traj.c2w) >= 2 and traj.timestamps != traj.depth_timestamps
 
 
-def write_trajectories(out_dir: Path, traj: Trajectory, retime: bool) -> None:
-    est, gt = estimate_arrays(traj, retime)
+def write_trajectories(
+    out_dir: Path, traj: Trajectory, retime: bool, keyframes: dict[int, np.ndarray] | None = None
+) -> None:
+    """traj_est.tum / .txt (on the refined keyframes, if given), traj_online.tum (as tracked, when
+    keyframes are given) and traj_gt.tum."""
+    est, gt = estimate_arrays(traj, retime, keyframes)
     write_tum(out_dir / TRAJ_EST_TUM, traj.timestamps, est)
     write_matrices(out_dir / TRAJ_EST_TXT, est)
+    if keyframes is not None:
+        write_tum(out_dir / TRAJ_ONLINE_TUM, traj.timestamps, estimate_arrays(traj, retime)[0])
     has_gt = np.isfinite(gt).all(axis=(1, 2))
     if has_gt.any():
         write_tum(out_dir / TRAJ_GT_TUM, np.asarray(traj.timestamps)[has_gt], gt[has_gt])
 
 
-def trajectory_metrics(traj: Trajectory, retime: bool) -> dict | None:
-    """ATE of the estimate so far (rigid alignment), or None without GT for at least 3 frames."""
-    est, gt = estimate_arrays(traj, retime)
+def trajectory_metrics(
+    traj: Trajectory, retime: bool, keyframes: dict[int, np.ndarray] | None = None
+) -> dict | None:
+    """ATE of the estimate so far (rigid alignment), or None without GT for at least 3 frames;
+    keyframes: as estimate_arrays."""
+    est, gt = estimate_arrays(traj, retime, keyframes)
     if len(est) < 3 or np.isfinite(gt).all(axis=(1, 2)).sum() < 3:
         return None
     result = ate(est, gt, align="rigid")
@@ -215,6 +241,25 @@ def _timing(system: SlamSystem, wall_s: float) -> dict:
     }
 
 
+def _tracking_blocks(system: SlamSystem, n: int) -> dict:
+    return {
+        "tracking": {
+            "lost_frames": sum(s["reason"].startswith("lost") for s in system.skipped),
+            "retries": system.retries,
+            "iters_mean": len(system.tracking_ms) / max(1, n - 1),
+            "protocol": "lost: tracked frames judged implausible (slam.guard) and kept at the "
+            "prediction; retries: trackings rerun from another start; iters_mean: tracking "
+            "iterations per frame after the first, retries included",
+        },
+        "skipped_frames": {
+            "count": len(system.skipped),
+            "frames": system.skipped,
+            "protocol": "frames neither tracked nor mapped (too little valid depth, or no ray "
+            "hitting the map); their pose is the motion model's prediction",
+        },
+    }
+
+
 def write_run_outputs(
     system: SlamSystem,
     dataset: RGBDDataset,
@@ -240,7 +285,8 @@ def write_run_outputs(
         save_checkpoint({**system.state_dict(), "wall_s": wall_s}, out_dir / CHECKPOINT)
     retime = cfg.output.retime_trajectory
     n = len(system.traj.indices)
-    write_trajectories(out_dir, system.traj, retime)
+    keyframes = system.mapper.keyframe_poses()
+    write_trajectories(out_dir, system.traj, retime, keyframes)
     if n > 0:
         plot_trajectory(out_dir / PLOTS / "trajectory.png", system.traj, retime)
     mesh = write_mesh(out_dir, system.nmap, cfg.output.mesh_spacing)
@@ -249,17 +295,17 @@ def write_run_outputs(
         "timing": _timing(system, wall_s),
         "memory": memory_metrics(system.nmap),
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
-        "skipped_frames": {
-            "count": len(system.skipped),
-            "frames": system.skipped,
-            "protocol": "frames neither tracked nor mapped (too little valid depth, or no ray "
-            "hitting the map); their pose is the motion model's prediction",
-        },
+        **_tracking_blocks(system, n),
         "complete": False,
     }
-    ate = trajectory_metrics(system.traj, retime)
+    ate = trajectory_metrics(system.traj, retime, keyframes)
     if ate is not None:
         metrics["ate"] = ate
+        metrics["ate"]["protocol"] += f"; {ON_KEYFRAMES}"
+        metrics["ate_online"] = trajectory_metrics(system.traj, retime)
+        metrics["ate_online"]["protocol"] += (
+            "; each frame's pose as tracked online (traj_online.tum)"
+        )
     if same_volume is not None:
         metrics["same_volume"] = same_volume
     elif cfg.eval.same_volume_every > 0:

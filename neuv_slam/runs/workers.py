@@ -36,7 +36,7 @@ class Link:
     """What the children share with the parent and with each other."""
 
     events: Any  # child -> parent: ("tracked" | "mapped" | "result" | "error", ...)
-    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms", "skipped"}, then None
+    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms", "skipped", "retries"}
     maps: Any  # mapper -> tracker: map snapshots {"version", "upto", "nmap", ...}
     progress: Any  # mp.Array("q", 2): (last frame the mapper finished, map version after it)
     stop: Any  # Ctrl-C: finish the current frame, hand over the state
@@ -150,7 +150,8 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
         res = system.track(system.to_device(frame))
         system.advance(res.c2w)
         pose = res.c2w.cpu().numpy()
-        link.track.put({"index": i, "c2w": pose, "iter_ms": res.iter_ms, "skipped": res.skipped})
+        msg = {"index": i, "c2w": pose, "iter_ms": res.iter_ms, "skipped": res.skipped}
+        link.track.put({**msg, "retries": res.retries})
         hmv = system.nmap.hmv
         info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
         link.events.put(("tracked", info))
@@ -213,7 +214,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         mapped = system.mapping_due and msg["skipped"] is None
         if mapped:
             c2w = system.map(system.to_device(frame), c2w)
-        system.record(frame, c2w, msg["iter_ms"], msg["skipped"])
+        system.record(frame, c2w, msg["iter_ms"], msg["skipped"], msg["retries"])
         upto = i
         if mapped:
             version += 1

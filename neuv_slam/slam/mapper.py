@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from neuv_slam.config import LossConfig, MapConfig, MappingConfig
@@ -276,6 +277,20 @@ class Mapper:
                 kf.c2w = retract_pose(kf.c2w, xi)
         return True
 
+    def refinement_steps(self) -> int:
+        """The global refinement's length: `mapping.final_iters` at most, and no more than draw
+        each kept keyframe pixel `mapping.final_visits` times on average (each step draws
+        `mapping.rays` rays over all keyframes), so that its cost follows the keyframes' pixels.
+
+        The measured runs kept their length: the built-in scene's 12 keyframes at 320x240 need
+        1710 steps for 76 visits (cap 1500), the Replica excerpt's 2 at 1200x680 3029 (cap 3000);
+        one keyframe at 640x480 gets 570.
+        """
+        if self.cfg.final_visits <= 0:
+            return self.cfg.final_iters
+        kept = sum(kf.u.numel() for kf in self.keyframes)
+        return min(self.cfg.final_iters, math.ceil(self.cfg.final_visits * kept / self.cfg.rays))
+
     def _refinement(self, iters: int) -> tuple[list[torch.Tensor], torch.optim.Adam | None, int]:
         """Pose updates, their optimiser and the first step: fresh, or those of a paused
         refinement of the same length."""
@@ -293,8 +308,9 @@ class Mapper:
             return True
         return self.cfg.keyframe_policy == "overlap" and coverage < self.cfg.keyframe_overlap
 
-    def keyframe_poses(self) -> dict[int, torch.Tensor]:
-        return {kf.index: kf.c2w for kf in self.keyframes}
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        """{frame index: (4, 4) float64 c2w} of the keyframes, as mapping has refined them."""
+        return {kf.index: kf.c2w.detach().cpu().double().numpy() for kf in self.keyframes}
 
     def state_dict(self) -> dict:
         return {

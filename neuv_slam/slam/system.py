@@ -9,76 +9,28 @@ process runs `track` (moving its motion model on with `advance`) and the mapper 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from neuv_slam.config import Config
 from neuv_slam.datasets.frame import Frame
+from neuv_slam.slam.guard import TrackingGuard
 from neuv_slam.slam.mapper import Mapper
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, frame_to_device
 from neuv_slam.slam.tracker import Tracker, TrackResult, predict_pose
+from neuv_slam.slam.trajectory import Trajectory
 
-__all__ = ["MIN_VALID_DEPTH_FRACTION", "SlamSystem", "Trajectory", "initial_pose"]
+__all__ = ["MIN_VALID_DEPTH_FRACTION", "SlamSystem", "initial_pose"]
 
 log = logging.getLogger("neuv_slam")
 
 # A frame with valid depth at fewer pixels than this is not tracked nor mapped (a covered lens,
 # a sensor glitch): its pose is the motion model's prediction.
 MIN_VALID_DEPTH_FRACTION = 0.01
-
-
-@dataclass
-class Trajectory:
-    """Poses of the processed frames as tracked, in processing order.
-
-    A tracked pose is the camera's at its depth image's time (tracking is decided by depth);
-    `outputs.estimate_arrays` gives what the trajectory files hold (with output.retime_trajectory,
-    the poses moved to the colour timestamps).
-    depth_timestamps holds NaN for frames of checkpoints written before it was recorded.
-    """
-
-    indices: list[int] = field(default_factory=list)
-    timestamps: list[float] = field(default_factory=list)
-    c2w: list[np.ndarray] = field(default_factory=list)  # (4, 4) float64 each
-    gt: list[np.ndarray | None] = field(default_factory=list)
-    depth_timestamps: list[float] = field(default_factory=list)
-
-    def append(self, frame: Frame | FrameData, c2w: torch.Tensor, gt: np.ndarray | None) -> None:
-        self.indices.append(frame.index)
-        self.timestamps.append(frame.timestamp)
-        self.depth_timestamps.append(frame.depth_timestamp)
-        self.c2w.append(c2w.detach().cpu().double().numpy())
-        self.gt.append(gt)
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 4, 4) estimates and (N, 4, 4) GT with NaN rows where GT is missing."""
-        est = np.stack(self.c2w) if self.c2w else np.zeros((0, 4, 4))
-        nan = np.full((4, 4), np.nan)
-        gt = np.stack([nan if g is None else g for g in self.gt]) if self.gt else est.copy()
-        return est, gt
-
-    def state_dict(self) -> dict:
-        """Poses as float64 tensors (a checkpoint holds no numpy objects: checkpoint.py)."""
-        return dict(
-            indices=list(self.indices),
-            timestamps=list(self.timestamps),
-            c2w=[torch.from_numpy(p) for p in self.c2w],
-            gt=[None if g is None else torch.from_numpy(np.asarray(g)) for g in self.gt],
-            depth_timestamps=list(self.depth_timestamps),
-        )
-
-    @classmethod
-    def from_state_dict(cls, state: dict) -> Trajectory:
-        state = dict(state)
-        state.setdefault("depth_timestamps", [float("nan")] * len(state["timestamps"]))
-        state["c2w"] = [np.asarray(p.cpu(), dtype=np.float64) for p in state["c2w"]]
-        state["gt"] = [None if g is None else np.asarray(g.cpu()) for g in state["gt"]]
-        return cls(**state)
 
 
 def initial_pose(frame: Frame | FrameData) -> torch.Tensor:
@@ -103,9 +55,10 @@ class SlamSystem:
         self._last: torch.Tensor | None = None
         self._prev: torch.Tensor | None = None
         self.frames_done = 0
-        self.skipped: list[
-            dict
-        ] = []  # {"frame", "reason"} of the frames neither tracked nor mapped
+        # {"frame", "reason"} of the frames neither tracked nor mapped
+        self.skipped: list[dict] = []
+        self.guard = TrackingGuard(cfg.tracking)
+        self.retries = 0
 
     def to_device(self, frame: Frame) -> FrameData:
         return frame_to_device(frame, self.device, self.cfg.map.canny_low, self.cfg.map.canny_high)
@@ -117,7 +70,7 @@ class SlamSystem:
         c2w = res.c2w
         if self.mapping_due and res.skipped is None:
             c2w = self.map(fd, c2w)
-        self.record(frame, c2w, res.iter_ms, res.skipped)
+        self.record(frame, c2w, res.iter_ms, res.skipped, res.retries)
         return c2w
 
     def track(self, frame: FrameData) -> TrackResult:
@@ -132,7 +85,39 @@ class SlamSystem:
         if n_valid < MIN_VALID_DEPTH_FRACTION * n_pixels:
             reason = f"valid depth at {n_valid} of {n_pixels} pixels"
             return TrackResult(guess[0], float("nan"), 0, [], reason)
-        return self.tracker.track(self.nmap, frame, guess)
+        return self._guarded(frame, guess)
+
+    def _guarded(self, frame: FrameData, guess: torch.Tensor) -> TrackResult:
+        """Track from the guesses (K, 4, 4); an implausible result (slam.guard) is retried from the
+        other guesses, and if none gives a plausible one the frame is lost: skipped, at the
+        prediction guess[0]."""
+        res = self.tracker.track(self.nmap, frame, guess)
+        if res.skipped is not None:
+            return res
+        problem = self.guard.problem(res)
+        iter_ms, retries = list(res.iter_ms), 0
+        others = [g for g in guess if res.start is None or not torch.equal(g, res.start)]
+        for other in others:
+            if problem is None:
+                break
+            retries += 1
+            res = self.tracker.track(self.nmap, frame, other)
+            iter_ms += res.iter_ms
+            problem = res.skipped or self.guard.problem(res)
+        if problem is not None:
+            lost = f"lost: {problem}"
+            return TrackResult(guess[0], res.loss, res.iters, iter_ms, lost, retries=retries)
+        ratio = self.guard.ratio(res.loss)
+        log.info(
+            "frame %d: tracked in %d iterations, loss %.4g (%s x the running median), %.0f %% hits",
+            frame.index,
+            len(iter_ms),
+            res.loss,
+            "-" if ratio is None else f"{ratio:.2f}",
+            100 * res.hits,
+        )
+        self.guard.accept(res)
+        return dataclasses.replace(res, iter_ms=iter_ms, retries=retries)
 
     @property
     def mapping_due(self) -> bool:
@@ -150,10 +135,13 @@ class SlamSystem:
         c2w: torch.Tensor,
         tracking_ms: list[float],
         skipped: str | None = None,
+        retries: int = 0,
     ) -> None:
         """Book a finished frame with its final pose c2w (4, 4) and the times of its tracking
         iterations: the motion model, the trajectory, the frame count (checkpoints resume from it);
-        skipped: why it was neither tracked nor mapped (TrackResult.skipped), if it was not."""
+        skipped: why it was neither tracked nor mapped (TrackResult.skipped), if it was not;
+        retries: how often its tracking was rerun from another start (TrackResult.retries)."""
+        self.retries += retries
         if skipped is not None:
             log.warning("frame %d skipped (%s): kept the predicted pose", frame.index, skipped)
             self.skipped.append({"frame": frame.index, "reason": skipped})
@@ -174,9 +162,10 @@ class SlamSystem:
         self._prev = None if prev is None else prev.detach().to(self.device)
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> bool:
-        """After the last frame: the global refinement over all keyframes (mapping.final_iters).
-        Returns False if stop() paused it (Mapper.refine_keyframes; finish again to go on)."""
-        n = self.cfg.mapping.final_iters
+        """After the last frame: the global refinement over all keyframes (its length:
+        Mapper.refinement_steps). Returns False if stop() paused it (Mapper.refine_keyframes;
+        finish again to go on)."""
+        n = self.mapper.refinement_steps()
         if n > 0:
             log.info(
                 "final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes)
@@ -205,6 +194,8 @@ class SlamSystem:
             "frames_done": self.frames_done,
             "field_gen": self.nmap.field.gen.get_state(),
             "skipped": list(self.skipped),
+            "guard": self.guard.state_dict(),
+            "retries": self.retries,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -218,3 +209,5 @@ class SlamSystem:
         self.frames_done = state["frames_done"]
         self.nmap.field.gen.set_state(state["field_gen"])
         self.skipped = list(state["skipped"])
+        self.guard.load_state_dict(state["guard"])
+        self.retries = int(state["retries"])

@@ -24,6 +24,9 @@ class TrackResult:
     # Why the frame could not be tracked (then c2w is the predicted pose and the frame must not be
     # integrated), None when it was.
     skipped: str | None = None
+    hits: float = 1.0  # fraction of the sampled rays that hit the map, at the best pose
+    start: torch.Tensor | None = None  # (4, 4) the pose the optimisation started from
+    retries: int = 0  # optimisations rerun from other starts (slam.guard)
 
 
 def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) -> torch.Tensor:
@@ -65,7 +68,7 @@ class Tracker:
             [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}],
             betas=(cfg.beta1, 0.999),
         )
-        best_loss, best = float("inf"), inits[0].clone()
+        best_loss, best, hits = float("inf"), inits[0].clone(), 0.0
         iter_ms: list[float] = []
         it = 0
         # One pixel set for all iterations: the losses of different iterations are then comparable,
@@ -92,6 +95,7 @@ class Tracker:
                 value = float(loss.detach())
                 if value < best_loss:
                     best_loss, best = value, c2w.detach().clone()
+                    hits = rr.kept.numel() / cfg.rays
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -100,7 +104,7 @@ class Tracker:
                     break
         if not torch.isfinite(best).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
-        return TrackResult(best, best_loss, it, iter_ms)
+        return TrackResult(best, best_loss, it, iter_ms, hits=hits, start=c2w0)
 
     def _best_start(
         self,
