@@ -166,7 +166,7 @@ class TrackingConfig:
     # times the running median (0 = off), when fewer than min_hits of its rays hit the map, or when
     # tracking moved it more than max_step_m / max_step_deg; it is retried from the other start
     # candidates, then kept at the prediction and neither mapped nor made a keyframe.
-    lost_loss_factor: float = 8.0
+    lost_loss_factor: float = 10.0
     min_hits: float = 0.2
     max_step_m: float = 0.5
     max_step_deg: float = 45.0

@@ -249,7 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except RunFailed as e:  # outputs so far and a checkpoint are written: resumable
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(e.__cause__, ConfigError | DatasetError) else 1
     except RuntimeError as e:  # e.g. a failed tracker/mapper process
         print(f"error: {e}\n(run folder {out_dir} left unfinished)", file=sys.stderr)
         return 1

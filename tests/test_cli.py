@@ -94,6 +94,7 @@ def test_error_mid_sequence_leaves_an_unfinished_folder(tmp_path, folder_config,
     assert main([str(folder_config), "--output", str(out)]) == 2
     assert "2.png" in capsys.readouterr().err
     assert (out / "config.yaml").is_file() and not is_complete(out)
+    assert (out / "checkpoint.pt").is_file()  # resumable (tests/test_failures.py)
 
 
 def test_output_folder_holding_a_run_is_refused(tmp_path, folder_config):

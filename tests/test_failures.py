@@ -49,7 +49,7 @@ def test_a_corrupt_frame_stops_resumably_and_resume_ends_as_a_clean_run(
     bad.write_bytes(b"not a png")
     out = tmp_path / "run"
     capsys.readouterr()
-    assert main([str(cfg), "--output", str(out)]) == 1
+    assert main([str(cfg), "--output", str(out)]) == 2  # bad input, as before the run
     err = _error_lines(capsys)
     assert len(err) == 1 and "frame 5" in err[0] and "depth/5.png" in err[0], err
     assert f"--resume {out}" in err[0]

@@ -12,10 +12,16 @@ import torch
 from neuv_slam.config import TrackingConfig
 from neuv_slam.slam.tracker import TrackResult
 
-__all__ = ["TrackingGuard", "pose_step"]
+__all__ = ["MAX_LOST_IN_A_ROW", "TrackingGuard", "pose_step"]
 
-_WINDOW = 30  # tracked frames whose final losses make the running median
+# The loss test compares with the last few accepted frames: the loss rises steadily while the
+# camera enters space the map does not hold yet (TUM excerpt: 3x over 5 frames), a lost frame
+# jumps at once.
+_WINDOW = 5
 _WARMUP = 5  # frames tracked before the loss test applies
+# After this many lost frames in a row the next result is taken whatever it is: the camera has
+# moved on, and a map that stopped growing would make every later frame look lost too.
+MAX_LOST_IN_A_ROW = 3
 
 
 def pose_step(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
@@ -37,9 +43,12 @@ class TrackingGuard:
     def __init__(self, cfg: TrackingConfig) -> None:
         self.cfg = cfg
         self.losses: deque[float] = deque(maxlen=_WINDOW)
+        self.lost_in_a_row = 0
 
     def problem(self, res: TrackResult) -> str | None:
-        """Why `res` is implausible, or None."""
+        """Why `res` is implausible, or None (always None after MAX_LOST_IN_A_ROW lost frames)."""
+        if self.lost_in_a_row >= MAX_LOST_IN_A_ROW:
+            return None
         cfg = self.cfg
         if res.hits < cfg.min_hits:
             return f"{100 * res.hits:.0f} % of the rays hit the map (< {100 * cfg.min_hits:.0f} %)"
@@ -54,14 +63,21 @@ class TrackingGuard:
         return None
 
     def accept(self, res: TrackResult) -> None:
+        """`res` was taken: its loss joins the running median."""
         self.losses.append(res.loss)
+        self.lost_in_a_row = 0
+
+    def reject(self) -> None:
+        """The frame was lost."""
+        self.lost_in_a_row += 1
 
     def ratio(self, loss: float) -> float | None:
         """loss / the running median (None before any frame was accepted)."""
         return loss / float(np.median(self.losses)) if self.losses else None
 
     def state_dict(self) -> dict:
-        return {"losses": list(self.losses)}
+        return {"losses": list(self.losses), "lost_in_a_row": self.lost_in_a_row}
 
     def load_state_dict(self, state: dict) -> None:
         self.losses = deque(state["losses"], maxlen=_WINDOW)
+        self.lost_in_a_row = int(state["lost_in_a_row"])

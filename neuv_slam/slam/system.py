@@ -17,7 +17,7 @@ import torch
 
 from neuv_slam.config import Config
 from neuv_slam.datasets.frame import Frame
-from neuv_slam.slam.guard import TrackingGuard
+from neuv_slam.slam.guard import MAX_LOST_IN_A_ROW, TrackingGuard
 from neuv_slam.slam.mapper import Mapper
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, frame_to_device
@@ -105,16 +105,25 @@ class SlamSystem:
             iter_ms += res.iter_ms
             problem = res.skipped or self.guard.problem(res)
         if problem is not None:
+            self.guard.reject()
             lost = f"lost: {problem}"
             return TrackResult(guess[0], res.loss, res.iters, iter_ms, lost, retries=retries)
+        if self.guard.lost_in_a_row >= MAX_LOST_IN_A_ROW:
+            log.warning(
+                "frame %d: tracking taken as it is after %d lost frames in a row",
+                frame.index,
+                self.guard.lost_in_a_row,
+            )
         ratio = self.guard.ratio(res.loss)
         log.info(
-            "frame %d: tracked in %d iterations, loss %.4g (%s x the running median), %.0f %% hits",
+            "frame %d: tracked in %d iterations, loss %.4g (%s x the running median), %.0f %% "
+            "hits, depth residual %.2f cm",
             frame.index,
             len(iter_ms),
             res.loss,
             "-" if ratio is None else f"{ratio:.2f}",
             100 * res.hits,
+            100 * res.resid,
         )
         self.guard.accept(res)
         return dataclasses.replace(res, iter_ms=iter_ms, retries=retries)

@@ -25,6 +25,7 @@ class TrackResult:
     # integrated), None when it was.
     skipped: str | None = None
     hits: float = 1.0  # fraction of the sampled rays that hit the map, at the best pose
+    resid: float = 0.0  # median |rendered - observed| ray depth there, metres
     start: torch.Tensor | None = None  # (4, 4) the pose the optimisation started from
     retries: int = 0  # optimisations rerun from other starts (slam.guard)
 
@@ -68,7 +69,7 @@ class Tracker:
             [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}],
             betas=(cfg.beta1, 0.999),
         )
-        best_loss, best, hits = float("inf"), inits[0].clone(), 0.0
+        best_loss, best, hits, resid = float("inf"), inits[0].clone(), 0.0, 0.0
         iter_ms: list[float] = []
         it = 0
         # One pixel set for all iterations: the losses of different iterations are then comparable,
@@ -96,6 +97,7 @@ class Tracker:
                 if value < best_loss:
                     best_loss, best = value, c2w.detach().clone()
                     hits = rr.kept.numel() / cfg.rays
+                    resid = float((rr.out.depth.detach() - rays.t_gt[rr.kept]).abs().median())
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -104,7 +106,7 @@ class Tracker:
                     break
         if not torch.isfinite(best).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
-        return TrackResult(best, best_loss, it, iter_ms, hits=hits, start=c2w0)
+        return TrackResult(best, best_loss, it, iter_ms, hits=hits, resid=resid, start=c2w0)
 
     def _best_start(
         self,

@@ -1,0 +1,81 @@
+"""Loss of tracking is noticed before the frame reaches the map (slam.guard)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import slam_fixtures as sf
+import torch
+
+from neuv_slam.config import TrackingConfig
+from neuv_slam.datasets import make_dataset
+from neuv_slam.geometry import se3_exp
+from neuv_slam.metrics.trajectory import ate
+from neuv_slam.slam.guard import MAX_LOST_IN_A_ROW, TrackingGuard, pose_step
+from neuv_slam.slam.system import SlamSystem
+from neuv_slam.slam.tracker import TrackResult
+
+
+def test_pose_step_against_a_known_motion():
+    a = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.05, 0.02, -0.1], dtype=torch.float64))
+    step = se3_exp(torch.tensor([0.3, 0.0, 0.4, 0.0, 0.0, math.radians(20)], dtype=torch.float64))
+    metres, degrees = pose_step(a, a @ step)
+    assert metres == pytest.approx(float(step[:3, 3].norm()), abs=1e-9)
+    assert degrees == pytest.approx(20.0, abs=1e-6)
+
+
+def test_the_guard_judges_hits_steps_and_losses():
+    guard = TrackingGuard(TrackingConfig(lost_loss_factor=8.0, min_hits=0.2, max_step_m=0.5))
+    eye = torch.eye(4)
+
+    def result(loss: float, hits: float = 1.0, moved: float = 0.0) -> TrackResult:
+        c2w = eye.clone()
+        c2w[0, 3] = moved
+        return TrackResult(c2w, loss, 10, [], hits=hits, start=eye)
+
+    assert "hit the map" in guard.problem(result(1.0, hits=0.1))
+    assert "moved 0.60 m" in guard.problem(result(1.0, moved=0.6))
+    assert guard.problem(result(100.0)) is None  # no median yet: nothing to compare with
+    for loss in (1.0, 1.2, 0.9, 1.1, 1.0):
+        guard.accept(result(loss))
+    assert guard.problem(result(7.9)) is None
+    assert "8.5 x the running median" in guard.problem(result(8.5))
+    for _ in range(MAX_LOST_IN_A_ROW):
+        guard.reject()
+    assert guard.problem(result(100.0)) is None  # the camera has moved on: take what comes
+    guard.accept(result(1.0))
+    assert guard.problem(result(100.0)) is not None
+
+
+@pytest.mark.slow
+def test_an_unrelated_frame_is_lost_not_mapped_and_tracking_reacquires(tmp_path_factory):
+    """Frame 12 replaced by frame 24's images (the other side of the loop): it is marked lost,
+    leaves the map as it was, and the frames after it are tracked again, the run's ATE within 2x
+    of the clean run's."""
+    cfg = sf.slam_config(sf.scene_cache(tmp_path_factory), "mapping.final_iters=0")
+    ds = make_dataset(cfg.data)
+    frames = [ds[i] for i in range(len(ds))]
+    bad = dataclasses.replace(frames[24], index=12, c2w_gt=frames[12].c2w_gt)
+    bad = dataclasses.replace(bad, timestamp=frames[12].timestamp)
+    runs = {}
+    for name, seq in (("clean", frames), ("bad", [*frames[:12], bad, *frames[13:]])):
+        system = SlamSystem(cfg, "cpu")
+        voxels = []
+        for frame in seq:
+            system.process(frame)
+            voxels.append(system.nmap.hmv.num_sparse + system.nmap.hmv.num_dense)
+        est, gt = system.traj.arrays()
+        runs[name] = (system, voxels, ate(est, gt)["rmse_cm"])
+    system, voxels, bad_ate = runs["bad"]
+    assert [s["frame"] for s in system.skipped] == [12]
+    assert system.skipped[0]["reason"].startswith("lost: ")
+    assert voxels[12] == voxels[11]  # not integrated
+    assert 12 not in [kf.index for kf in system.mapper.keyframes]
+    clean_ate = runs["clean"][2]
+    print(f"ATE clean {clean_ate:.2f} cm, with the lost frame {bad_ate:.2f} cm:", system.skipped)
+    assert bad_ate <= 2 * clean_ate
+    assert not runs["clean"][0].skipped  # and no false alarm on the clean sequence
+    np.testing.assert_array_equal(system.traj.c2w[12], system.traj.c2w[11])  # zero motion
