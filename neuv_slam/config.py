@@ -162,11 +162,13 @@ class TrackingConfig:
     # stop when an iteration moves the pose by less than this in every se(3) coordinate
     # (metres of translation, radians of rotation)
     early_stop: float = 1e-5
-    # Loss of tracking (slam.guard): a frame is implausible when its final loss exceeds this many
-    # times the running median (0 = off), when fewer than min_hits of its rays hit the map, or when
-    # tracking moved it more than max_step_m / max_step_deg; it is retried from the other start
-    # candidates, then kept at the prediction and neither mapped nor made a keyframe.
-    lost_loss_factor: float = 10.0
+    # Loss of tracking (slam.guard): a frame is implausible when its final loss and its median
+    # depth residual exceed these many times their running medians (0 = off), when fewer than
+    # min_hits of its rays hit the map, or when tracking moved it more than max_step_m /
+    # max_step_deg; it is retried from the other start candidates, then kept at the prediction
+    # and neither mapped nor made a keyframe.
+    lost_loss_factor: float = 4.0
+    lost_resid_factor: float = 4.0
     min_hits: float = 0.2
     max_step_m: float = 0.5
     max_step_deg: float = 45.0

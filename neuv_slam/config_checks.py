@@ -114,6 +114,7 @@ def _optimisation(cfg: Config) -> None:
     check(
         t.lost_loss_factor >= 0, "tracking.lost_loss_factor", ">= 0 (0 = off)", t.lost_loss_factor
     )
+    check(t.lost_resid_factor >= 0, "tracking.lost_resid_factor", ">= 0", t.lost_resid_factor)
     check(0 <= t.min_hits <= 1, "tracking.min_hits", "in [0, 1]", t.min_hits)
     for name in ("max_step_m", "max_step_deg"):
         check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))

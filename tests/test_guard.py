@@ -28,26 +28,28 @@ def test_pose_step_against_a_known_motion():
 
 
 def test_the_guard_judges_hits_steps_and_losses():
-    guard = TrackingGuard(TrackingConfig(lost_loss_factor=8.0, min_hits=0.2, max_step_m=0.5))
+    cfg = TrackingConfig(lost_loss_factor=8.0, lost_resid_factor=3.0, min_hits=0.2, max_step_m=0.5)
+    guard = TrackingGuard(cfg)
     eye = torch.eye(4)
 
-    def result(loss: float, hits: float = 1.0, moved: float = 0.0) -> TrackResult:
+    def result(loss: float, hits: float = 1.0, moved: float = 0.0, resid=0.01) -> TrackResult:
         c2w = eye.clone()
         c2w[0, 3] = moved
-        return TrackResult(c2w, loss, 10, [], hits=hits, start=eye)
+        return TrackResult(c2w, loss, 10, [], hits=hits, resid=resid, start=eye)
 
     assert "hit the map" in guard.problem(result(1.0, hits=0.1))
     assert "moved 0.60 m" in guard.problem(result(1.0, moved=0.6))
     assert guard.problem(result(100.0)) is None  # no median yet: nothing to compare with
     for loss in (1.0, 1.2, 0.9, 1.1, 1.0):
         guard.accept(result(loss))
-    assert guard.problem(result(7.9)) is None
-    assert "8.5 x the running median" in guard.problem(result(8.5))
+    assert guard.problem(result(7.9, resid=0.05)) is None
+    assert guard.problem(result(8.5, resid=0.02)) is None  # new space: the depth still agrees
+    assert "loss 8.5 x and depth residual 5.0 x" in guard.problem(result(8.5, resid=0.05))
     for _ in range(MAX_LOST_IN_A_ROW):
         guard.reject()
-    assert guard.problem(result(100.0)) is None  # the camera has moved on: take what comes
+    assert guard.problem(result(100.0, resid=1.0)) is None  # moved on: take what comes
     guard.accept(result(1.0))
-    assert guard.problem(result(100.0)) is not None
+    assert guard.problem(result(100.0, resid=1.0)) is not None
 
 
 @pytest.mark.slow

@@ -35,14 +35,18 @@ class TrackingGuard:
     """Judges tracked poses (tracking.lost_loss_factor, min_hits, max_step_m, max_step_deg).
 
     A result is implausible when its final loss exceeds `lost_loss_factor` times the median of the
-    last tracked frames' (once a few were), when fewer than `min_hits` of its rays hit the map, or
-    when the optimisation moved the pose further than a camera moves between two frames. The
-    losses of accepted frames only feed the median, so a run of lost frames cannot raise it.
+    last tracked frames' and its median depth residual `lost_resid_factor` times theirs (once a
+    few were tracked), when fewer than `min_hits` of its rays hit the map, or when the optimisation
+    moved the pose further than a camera moves between two frames. Both at once: the loss alone
+    also rises while the camera enters space the map does not hold yet, where the depth of the
+    rays that hit the map still agrees. Only accepted frames feed the medians, so a run of lost
+    frames cannot raise them.
     """
 
     def __init__(self, cfg: TrackingConfig) -> None:
         self.cfg = cfg
         self.losses: deque[float] = deque(maxlen=_WINDOW)
+        self.resids: deque[float] = deque(maxlen=_WINDOW)
         self.lost_in_a_row = 0
 
     def problem(self, res: TrackResult) -> str | None:
@@ -57,27 +61,40 @@ class TrackingGuard:
             if metres > cfg.max_step_m or degrees > cfg.max_step_deg:
                 return f"the pose moved {metres:.2f} m / {degrees:.1f} degrees while tracking"
         if cfg.lost_loss_factor > 0 and len(self.losses) >= _WARMUP:
-            median = float(np.median(self.losses))
-            if res.loss > cfg.lost_loss_factor * median:
-                return f"loss {res.loss:.3g} is {res.loss / median:.1f} x the running median"
+            loss_ratio = res.loss / float(np.median(self.losses))
+            resid_ratio = res.resid / max(float(np.median(self.resids)), 1e-4)
+            if loss_ratio > cfg.lost_loss_factor and resid_ratio > cfg.lost_resid_factor:
+                return (
+                    f"loss {loss_ratio:.1f} x and depth residual {resid_ratio:.1f} x their "
+                    "running medians"
+                )
         return None
 
     def accept(self, res: TrackResult) -> None:
         """`res` was taken: its loss joins the running median."""
         self.losses.append(res.loss)
+        self.resids.append(res.resid)
         self.lost_in_a_row = 0
 
     def reject(self) -> None:
         """The frame was lost."""
         self.lost_in_a_row += 1
 
-    def ratio(self, loss: float) -> float | None:
-        """loss / the running median (None before any frame was accepted)."""
-        return loss / float(np.median(self.losses)) if self.losses else None
+    def ratios(self, res: TrackResult) -> tuple[float, float] | None:
+        """res's loss and depth residual over their running medians (None before any frame)."""
+        if not self.losses:
+            return None
+        resid = max(float(np.median(self.resids)), 1e-4)
+        return res.loss / float(np.median(self.losses)), res.resid / resid
 
     def state_dict(self) -> dict:
-        return {"losses": list(self.losses), "lost_in_a_row": self.lost_in_a_row}
+        return {
+            "losses": list(self.losses),
+            "resids": list(self.resids),
+            "lost_in_a_row": self.lost_in_a_row,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.losses = deque(state["losses"], maxlen=_WINDOW)
+        self.resids = deque(state["resids"], maxlen=_WINDOW)
         self.lost_in_a_row = int(state["lost_in_a_row"])

@@ -114,16 +114,16 @@ class SlamSystem:
                 frame.index,
                 self.guard.lost_in_a_row,
             )
-        ratio = self.guard.ratio(res.loss)
+        ratios = self.guard.ratios(res)
         log.info(
-            "frame %d: tracked in %d iterations, loss %.4g (%s x the running median), %.0f %% "
-            "hits, depth residual %.2f cm",
+            "frame %d: tracked in %d iterations, loss %.4g, depth residual %.2f cm (%s x their "
+            "running medians), %.0f %% hits",
             frame.index,
             len(iter_ms),
             res.loss,
-            "-" if ratio is None else f"{ratio:.2f}",
-            100 * res.hits,
             100 * res.resid,
+            "-" if ratios is None else f"{ratios[0]:.2f} / {ratios[1]:.2f}",
+            100 * res.hits,
         )
         self.guard.accept(res)
         return dataclasses.replace(res, iter_ms=iter_ms, retries=retries)
