@@ -42,6 +42,7 @@ __all__ = [
     "MappingConfig",
     "OutputConfig",
     "RenderConfig",
+    "RosbagConfig",
     "SlamConfig",
     "SyntheticConfig",
     "TrackingConfig",
@@ -73,11 +74,24 @@ class SyntheticConfig:
 
 
 @dataclass
+class RosbagConfig:
+    # Topics of a ROS 1 .bag or ROS 2 bag folder; "" = the one topic of its kind (colour: rgb8, bgr8,
+    # mono8 or compressed colour; depth: 16UC1 or 32FC1, raw or compressedDepth).
+    color_topic: str = ""  # sensor_msgs Image or CompressedImage of the colour camera
+    depth_topic: str = ""  # depth registered to the colour camera (e.g. aligned_depth_to_color)
+    camera_info_topic: str = ""  # sensor_msgs CameraInfo of the colour camera ("" = auto)
+    # Optional ground truth: a PoseStamped or TransformStamped topic of the colour camera's optical
+    # frame in the world, or a TUM trajectory file (timestamp tx ty tz qx qy qz qw); not both.
+    pose_topic: str = ""
+    gt_file: str = ""
+
+
+@dataclass
 class DataConfig:
-    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic"] = (
+    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic", "rosbag"] = (
         "synthetic"  # loader name
     )
-    root: str = ""  # dataset folder (unused by synthetic)
+    root: str = ""  # dataset folder (unused by synthetic); rosbag: a ROS 1 .bag or ROS 2 bag folder
     start: int = 0  # first frame of the sequence used (index into the full sequence)
     stride: int = 1  # use every stride-th frame
     max_frames: int = -1  # number of frames used after slicing (-1 = all)
@@ -91,13 +105,14 @@ class DataConfig:
     depth_scale: float | None = None  # raw depth units per metre override (None = dataset default)
     max_depth: float = 0.0  # depth beyond this is set invalid, metres (0 = keep all)
     crop_edge: int = 0  # pixels cropped at each border before downscaling (intrinsics shifted)
-    max_time_diff: float = 0.02  # TUM rgb/depth/GT association tolerance, seconds
+    max_time_diff: float = 0.02  # TUM / ROS bag rgb/depth/GT association tolerance, seconds
     undistort: bool = False  # undistort rgb and depth with the lens distortion before use
     distortion: list[float] | None = None  # OpenCV coefficients k1 k2 p1 p2 [k3] (None = dataset's)
     prefetch: int = 0  # frames loaded ahead in a background thread (0 = off)
     synthetic: SyntheticConfig = dataclasses.field(
         default_factory=SyntheticConfig
     )  # built-in scene options
+    rosbag: RosbagConfig = dataclasses.field(default_factory=RosbagConfig)  # ROS bag options
 
 
 @dataclass

@@ -65,6 +65,13 @@ def _data(cfg: Config) -> None:
         d.distortion,
     )
     check(d.prefetch >= 0, "data.prefetch", ">= 0", d.prefetch)
+    r = d.rosbag
+    check(
+        not (r.pose_topic and r.gt_file),
+        "data.rosbag.gt_file",
+        "empty when data.rosbag.pose_topic is set (one source of ground truth)",
+        r.gt_file,
+    )
     s = d.synthetic
     check(s.n_frames >= 1, "data.synthetic.n_frames", ">= 1", s.n_frames)
     check(

@@ -32,6 +32,7 @@ _MODULES = {
     "tum": "neuv_slam.datasets.tum",
     "folder": "neuv_slam.datasets.folder",
     "synthetic": "neuv_slam.datasets.synthetic",
+    "rosbag": "neuv_slam.datasets.rosbag",
 }
 _REGISTRY: dict[str, type[RGBDDataset]] = {}
 

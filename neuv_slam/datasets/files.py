@@ -13,7 +13,9 @@ __all__ = [
     "RIGID_TOL",
     "DatasetError",
     "RawImages",
+    "check_depth",
     "check_rigid",
+    "decode_rgb",
     "read_depth",
     "read_pose_lines",
     "read_rgb",
@@ -61,14 +63,18 @@ def read_rgb(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"missing image file: {path}")
-    data = path.read_bytes()
+    return decode_rgb(path.read_bytes(), str(path))
+
+
+def decode_rgb(data: bytes, where: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an encoded (PNG, JPEG, ...) image; DatasetError naming `where`."""
     # libjpeg only warns about a truncated file and OpenCV returns it grey-filled: a JPEG that does
     # not end with its end-of-image marker (trailing zero padding allowed) is cut short.
     if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
-        raise DatasetError(f"truncated JPEG (no end-of-image marker FFD9 at its end): {path}")
+        raise DatasetError(f"truncated JPEG (no end-of-image marker FFD9 at its end): {where}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
-        raise DatasetError(f"cannot decode image (corrupt or unsupported format): {path}")
+        raise DatasetError(f"cannot decode image (corrupt or unsupported format): {where}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -84,17 +90,23 @@ def read_depth(path: str | Path, depth_scale: float) -> np.ndarray:
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DatasetError(f"cannot decode depth image (corrupt or unsupported format): {path}")
+    return check_depth(raw, depth_scale, str(path))
+
+
+def check_depth(raw: np.ndarray, depth_scale: float, where: str) -> np.ndarray:
+    """(H, W) float32 metres (raw / depth_scale) of a decoded depth image; DatasetError naming
+    `where` if it is multi-channel, 8-bit, non-finite or negative."""
     if raw.ndim != 2:
-        raise DatasetError(f"depth image must be single-channel, got shape {raw.shape}: {path}")
+        raise DatasetError(f"depth image must be single-channel, got shape {raw.shape}: {where}")
     if (
         raw.dtype == np.uint8
     ):  # 256 levels: a visualisation or a lossy conversion, not a sensor's depth
-        raise DatasetError(f"depth image is 8-bit, expected 16-bit (or float) depth: {path}")
+        raise DatasetError(f"depth image is 8-bit, expected 16-bit (or float) depth: {where}")
     depth = raw.astype(np.float32) / np.float32(depth_scale)
     if not np.isfinite(depth).all():
-        raise DatasetError(f"depth image has non-finite values: {path}")
+        raise DatasetError(f"depth image has non-finite values: {where}")
     if (depth < 0).any():
-        raise DatasetError(f"depth image has negative values: {path}")
+        raise DatasetError(f"depth image has negative values: {where}")
     return depth
 
 

@@ -23,7 +23,15 @@ from neuv_slam.datasets import register_dataset
 from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset, read_text
 from neuv_slam.datasets.frame import Intrinsics
 
-__all__ = ["FREIBURG_CAMERAS", "TUMDataset", "associate", "read_tum_list", "read_tum_trajectory"]
+__all__ = [
+    "FREIBURG_CAMERAS",
+    "TUMDataset",
+    "associate",
+    "pose_matrices",
+    "poses_at",
+    "read_tum_list",
+    "read_tum_trajectory",
+]
 
 # (fx, fy, cx, cy), distortion k1 k2 p1 p2 k3; from the TUM benchmark's camera calibration page.
 FREIBURG_CAMERAS = {
@@ -97,12 +105,36 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not rows:
         raise DatasetError(f"trajectory file is empty: {path}")
     data = np.array(rows, dtype=np.float64)
-    poses = np.full((len(data), 4, 4), np.nan)
-    ok = np.isfinite(data).all(axis=1)
+    # A row with a non-finite timestamp is as unusable as one with a non-finite pose.
+    xyz = np.where(np.isfinite(data[:, :1]), data[:, 1:4], np.nan)
+    return data[:, 0], pose_matrices(xyz, data[:, 4:])
+
+
+def pose_matrices(xyz: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) float64 poses from (N, 3) translations and (N, 4) unit quaternions qx qy qz qw.
+
+    Rows with a non-finite value become NaN poses (missing ground truth).
+    """
+    poses = np.full((len(xyz), 4, 4), np.nan)
+    ok = np.isfinite(xyz).all(axis=1) & np.isfinite(quat).all(axis=1)
     poses[ok] = np.eye(4)
-    poses[ok, :3, :3] = Rotation.from_quat(data[ok, 4:]).as_matrix()  # scipy: scalar-last, as TUM
-    poses[ok, :3, 3] = data[ok, 1:4]
-    return data[:, 0], poses
+    poses[ok, :3, :3] = Rotation.from_quat(quat[ok]).as_matrix()  # scipy: scalar-last, as TUM
+    poses[ok, :3, 3] = xyz[ok]
+    return poses
+
+
+def poses_at(
+    gt_t: np.ndarray, gt_poses: np.ndarray, stamps: np.ndarray, max_diff: float
+) -> list[np.ndarray | None] | None:
+    """The pose of (N, 4, 4) gt_poses at ascending times gt_t (N,) nearest each of stamps (M,).
+
+    None for a frame with no finite pose within max_diff seconds; None overall where no frame has one.
+    """
+    j = _nearest(gt_t, stamps)
+    ok = (np.abs(gt_t[j] - stamps) < max_diff) & np.isfinite(gt_poses[j]).all(axis=(1, 2))
+    if not ok.any():
+        return None
+    return [gt_poses[jj] if good else None for jj, good in zip(j, ok, strict=True)]
 
 
 def associate(a: np.ndarray, b: np.ndarray, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
@@ -169,11 +201,8 @@ class TUMDataset(RGBDDataset):
         gt_t, gt_poses = read_tum_trajectory(gt_path)
         if np.any(np.diff(gt_t) < 0):
             raise DatasetError(f"{gt_path}: timestamps are not in increasing order")
-        j = _nearest(gt_t, self._stamps)
-        ok = (np.abs(gt_t[j] - self._stamps) < self.cfg.max_time_diff) & np.isfinite(
-            gt_poses[j]
-        ).all(axis=(1, 2))
-        if not ok.any():
+        poses = poses_at(gt_t, gt_poses, self._stamps, self.cfg.max_time_diff)
+        if poses is None:
             log.warning(
                 "%s covers %.3f-%.3f s but no frame (%.3f-%.3f s) has a pose there within "
                 "data.max_time_diff=%g s: running without ground truth",
@@ -184,8 +213,7 @@ class TUMDataset(RGBDDataset):
                 self._stamps[-1],
                 self.cfg.max_time_diff,
             )
-            return None
-        return [gt_poses[jj] if good else None for jj, good in zip(j, ok, strict=True)]
+        return poses
 
     def _raw_len(self) -> int:
         return len(self._stamps)
