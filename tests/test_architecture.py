@@ -23,7 +23,7 @@ FLOORS = [
     {"slam"},
     {"runs"},
     {"experiments"},
-    {"run"},
+    {"run", "convert"},
 ]
 
 

@@ -264,7 +264,9 @@ def test_tum_intrinsics_from_folder_name(tmp_path, tum_dir):
 def test_registry_rejects_unknown_names():
     cfg = DataConfig()
     object.__setattr__(cfg, "dataset", "kitti")  # past the config's own Literal check
-    with pytest.raises(DatasetError, match=r"unknown dataset 'kitti'.*folder, replica, rosbag, scannet"):
+    with pytest.raises(
+        DatasetError, match=r"unknown dataset 'kitti'.*folder, replica, rosbag, scannet"
+    ):
         make_dataset(cfg)
 
 

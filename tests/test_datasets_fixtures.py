@@ -90,6 +90,23 @@ def test_folder_distortion_is_used_when_undistorting(make_folder):
     np.testing.assert_array_equal(open_ds("folder", root, undistort=False)[0].rgb, plain.rgb)
 
 
+def test_folder_timestamps(make_folder):
+    """timestamps.txt: colour time, optionally the depth time; else the frame index."""
+    root = make_folder(n=3)
+    assert list(open_ds("folder", root).timestamps) == [0.0, 1.0, 2.0]
+    (root / "timestamps.txt").write_text("10.5\n11.25 11.3\n\n12.0 11.99\n")
+    ds = open_ds("folder", root)
+    np.testing.assert_array_equal(ds.timestamps, [10.5, 11.25, 12.0])
+    np.testing.assert_array_equal(ds.depth_timestamps, [10.5, 11.3, 11.99])
+    assert ds[1].timestamp == 11.25 and ds[1].depth_timestamp == 11.3
+    (root / "timestamps.txt").write_text("1\n2\n")
+    with pytest.raises(DatasetError, match=r"timestamps.txt: has 2 lines but the sequence has 3"):
+        open_ds("folder", root)
+    (root / "timestamps.txt").write_text("1\n2 x\n3\n")
+    with pytest.raises(DatasetError, match=r"timestamps.txt:2: expected 'colour_time \[depth_time"):
+        open_ds("folder", root)
+
+
 def test_folder_without_poses(make_folder):
     ds = open_ds("folder", make_folder(poses=False))
     assert not ds.has_gt and ds[0].c2w_gt is None

@@ -127,6 +127,15 @@ class RGBDDataset(abc.ABC):
         """Whether the dataset provides ground-truth poses (individual ones may still be None)."""
         return False
 
+    @property
+    def distortion(self) -> list[float] | None:
+        """OpenCV coefficients that still describe the frames: None once they are undistorted
+        (data.undistort) or where none are known."""
+        if self._distortion() is not None:
+            return None
+        coeffs = self.cfg.distortion if self.cfg.distortion is not None else self._raw_distortion()
+        return [float(x) for x in coeffs] if coeffs is not None and any(coeffs) else None
+
     # ---- public interface ------------------------------------------------------------------------
 
     @property

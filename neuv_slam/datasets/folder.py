@@ -5,6 +5,8 @@
     root/intrinsics.yaml          fx, fy, cx, cy (pixels), depth_scale; optional distortion
     root/poses.txt                optional: one camera-to-world 4x4 per line (16 numbers, row-major,
                                   OpenCV axes x right, y down, z forward); a row of nan = unknown
+    root/timestamps.txt           optional: one line per frame, the colour image's time in seconds,
+                                  optionally followed by the depth image's (else the frame index)
 
 Colour and depth are paired by file name (without extension) and ordered naturally (the numbers in
 a name compared as numbers: frame_2 before frame_10). Every name must follow the sequence's naming
@@ -76,6 +78,26 @@ def _frames(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
     return frames
 
 
+def _read_stamps(path: Path, expected: int) -> np.ndarray:
+    """(N, 2) float64 seconds, colour and depth time per frame, from timestamps.txt."""
+    rows = []
+    for n, line in enumerate(read_text(path).splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(x) for x in line.split()]
+        except ValueError:
+            values = []
+        if len(values) not in (1, 2) or not np.isfinite(values).all():
+            raise DatasetError(
+                f"{path}:{n}: expected 'colour_time [depth_time]' (seconds), got {line!r}"
+            )
+        rows.append(values if len(values) == 2 else values * 2)  # one time: taken together
+    if len(rows) != expected:
+        raise DatasetError(f"{path}: has {len(rows)} lines but the sequence has {expected} frames")
+    return np.array(rows, dtype=np.float64)
+
+
 @register_dataset("folder")
 class FolderDataset(RGBDDataset):
     """Your own RGB-D frames in the folder format above."""
@@ -101,6 +123,8 @@ class FolderDataset(RGBDDataset):
             self.depth_scale = self._meta["depth_scale"]
         poses_path = self.root / "poses.txt"
         self._poses = read_pose_lines(poses_path, len(names)) if poses_path.is_file() else None
+        stamps_path = self.root / "timestamps.txt"
+        self._stamps = _read_stamps(stamps_path, len(names)) if stamps_path.is_file() else None
 
     def _read_intrinsics_file(self) -> dict:
         path = self.root / "intrinsics.yaml"
@@ -170,6 +194,12 @@ class FolderDataset(RGBDDataset):
 
     def _raw_pose(self, raw_i: int) -> np.ndarray | None:
         return None if self._poses is None else self._poses[raw_i]
+
+    def _raw_timestamp(self, raw_i: int) -> float:
+        return float(raw_i) if self._stamps is None else float(self._stamps[raw_i, 0])
+
+    def _raw_depth_timestamp(self, raw_i: int) -> float:
+        return float(raw_i) if self._stamps is None else float(self._stamps[raw_i, 1])
 
     @property
     def has_gt(self) -> bool:
