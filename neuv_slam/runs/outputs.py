@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -14,7 +13,8 @@ from neuv_slam.datasets.base import RGBDDataset
 from neuv_slam.mesh.extract import extract_mesh, save_mesh
 from neuv_slam.metrics.image import psnr
 from neuv_slam.metrics.timing import peak_rss_mb
-from neuv_slam.metrics.trajectory import ate, interpolate_poses, write_matrices, write_tum
+from neuv_slam.metrics.trajectory import write_matrices, write_tum
+from neuv_slam.runs.estimates import estimate_arrays, trajectory_metrics
 from neuv_slam.runs.folder import (
     CHECKPOINT,
     MESH,
@@ -25,6 +25,7 @@ from neuv_slam.runs.folder import (
     merge_metrics,
     save_checkpoint,
 )
+from neuv_slam.runs.plots import plot_trajectory, save_render_plot
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.system import SlamSystem, Trajectory
 
@@ -38,38 +39,6 @@ __all__ = [
 ]
 
 
-def estimate_arrays(traj: Trajectory, retime: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 4, 4) estimated c2w at the frames' (colour) timestamps and (N, 4, 4) GT, NaN where missing.
-
-    A tracked pose is the camera's at its depth image's time. With `retime` (output.retime_trajectory)
-    the poses are moved to the colour timestamps, at which GT is looked up and which the trajectory
-    files carry, by interpolating the tracked trajectory in time (eval.trajectory.interpolate_poses;
-    the newest frame extrapolates the last segment). On TUM the two images of a frame are up to 20 ms
-    apart, at 0.2-0.4 m/s. Without retime (the default, the protocol of NICE-SLAM, Vox-Fusion and
-    the paper), or where the two times are equal, the poses are as tracked.
-    """
-    est, gt = traj.arrays()
-    if not _retimes(traj, retime):
-        return est, gt
-    t_rgb = np.asarray(traj.timestamps, dtype=np.float64)
-    t_depth = np.asarray(traj.depth_timestamps, dtype=np.float64)
-    if not np.isfinite(t_depth).all():
-        raise ValueError(
-            "the trajectory has frames without a depth timestamp (a checkpoint written before they "
-            "were recorded): resume with --set output.retime_trajectory=false"
-        )
-    if np.any(np.diff(t_depth) <= 0):
-        raise ValueError(
-            "cannot retime the trajectory: the depth timestamps of the processed frames are not "
-            "strictly increasing (set output.retime_trajectory=false to write the poses as tracked)"
-        )
-    return interpolate_poses(est, t_depth, t_rgb), gt
-
-
-def _retimes(traj: Trajectory, retime: bool) -> bool:
-    return retime and len(traj.c2w) >= 2 and traj.timestamps != traj.depth_timestamps
-
-
 def write_trajectories(out_dir: Path, traj: Trajectory, retime: bool) -> None:
     est, gt = estimate_arrays(traj, retime)
     write_tum(out_dir / TRAJ_EST_TUM, traj.timestamps, est)
@@ -77,76 +46,6 @@ def write_trajectories(out_dir: Path, traj: Trajectory, retime: bool) -> None:
     has_gt = np.isfinite(gt).all(axis=(1, 2))
     if has_gt.any():
         write_tum(out_dir / TRAJ_GT_TUM, np.asarray(traj.timestamps)[has_gt], gt[has_gt])
-
-
-def trajectory_metrics(traj: Trajectory, retime: bool) -> dict | None:
-    """ATE of the estimate so far (rigid alignment), or None without GT for at least 3 frames."""
-    est, gt = estimate_arrays(traj, retime)
-    if len(est) < 3 or np.isfinite(gt).all(axis=(1, 2)).sum() < 3:
-        return None
-    result = ate(est, gt, align="rigid")
-    if _retimes(traj, retime):
-        result["protocol"] += (
-            "; estimate at the colour timestamps: the tracked poses (at the depth images' times) "
-            "interpolated in time (output.retime_trajectory)"
-        )
-    return result
-
-
-def plot_trajectory(path: Path, traj: Trajectory, retime: bool, size: int = 640) -> None:
-    """x-y projection of the estimate (red) and GT (green), as the paper's trajectory figure."""
-    est, gt = estimate_arrays(traj, retime)
-    pts = [est[:, :2, 3]]
-    has_gt = np.isfinite(gt).all(axis=(1, 2))
-    if has_gt.any():
-        pts.append(gt[has_gt, :2, 3])
-    allp = np.concatenate(pts)
-    lo, hi = allp.min(0), allp.max(0)
-    scale = (size - 80) / max(float((hi - lo).max()), 1e-3)
-    img = np.full((size, size, 3), 255, np.uint8)
-
-    def px(p: np.ndarray) -> np.ndarray:
-        q = (p - lo) * scale + 40
-        return np.stack([q[:, 0], size - q[:, 1]], 1).round().astype(np.int32)
-
-    if has_gt.any():
-        cv2.polylines(img, [px(gt[has_gt, :2, 3])], False, (0, 160, 0), 2, cv2.LINE_AA)
-    cv2.polylines(img, [px(est[:, :2, 3])], False, (0, 0, 220), 2, cv2.LINE_AA)
-    cv2.putText(img, "GT", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 160, 0), 1)
-    cv2.putText(img, "estimate", (10, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 220), 1)
-    cv2.putText(
-        img,
-        f"x-y plane, {100 / scale:.3g} cm per pixel",
-        (10, size - 10),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.45,
-        (0, 0, 0),
-        1,
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img)
-
-
-def _depth_vis(depth: np.ndarray, dmax: float) -> np.ndarray:
-    d = np.clip(depth / max(dmax, 1e-6), 0, 1)
-    vis = cv2.applyColorMap((d * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    vis[depth <= 0] = 0
-    return vis
-
-
-def save_render_plot(
-    path: Path, rgb: np.ndarray, depth: np.ndarray, rgb_ref: np.ndarray, depth_ref: np.ndarray
-) -> None:
-    """2x2 picture: input colour | rendered colour over input depth | rendered depth."""
-    dmax = float(np.percentile(depth_ref[depth_ref > 0], 99)) if (depth_ref > 0).any() else 1.0
-
-    def bgr(x: np.ndarray) -> np.ndarray:
-        return cv2.cvtColor((np.clip(x, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-
-    top = np.concatenate([bgr(rgb_ref), bgr(rgb)], 1)
-    bottom = np.concatenate([_depth_vis(depth_ref, dmax), _depth_vis(depth, dmax)], 1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), np.concatenate([top, bottom], 0))
 
 
 def write_mesh(out_dir: Path, nmap: NeuralMap, spacing: float):
