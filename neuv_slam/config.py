@@ -235,6 +235,14 @@ class OutputConfig:
     # colour timestamps, as NICE-SLAM, Vox-Fusion and the paper report TUM. Changes only datasets
     # whose two images have different timestamps (TUM); slam/outputs.estimate_arrays.
     retime_trajectory: bool = False
+    # Live view with rerun (pip install 'neuv-slam[viewer]'; sequential mode): "rerun" spawns the
+    # viewer (also `--viewer`); rerun_file saves a recording (.rrd, relative to the run folder).
+    viewer: Literal["off", "rerun"] = "off"
+    rerun_file: str = ""
+    viewer_render_every: int = (
+        25  # frames between rendered views logged (0 = none; ~1 s each on CPU)
+    )
+    viewer_voxels_every: int = 10  # frames between voxel centres logged (0 = none)
 
 
 @dataclass

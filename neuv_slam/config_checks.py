@@ -3,6 +3,7 @@ key, what was expected and what was given (neuv_slam.config.load_config runs the
 
 from __future__ import annotations
 
+import importlib.util
 import re
 from typing import TYPE_CHECKING, Any
 
@@ -121,7 +122,26 @@ def _optimisation(cfg: Config) -> None:
     )
 
 
+def _viewer(cfg: Config) -> None:
+    o = cfg.output
+    for name in ("viewer_render_every", "viewer_voxels_every"):
+        check(getattr(o, name) >= 0, f"output.{name}", ">= 0 (0 = never)", getattr(o, name))
+    if o.viewer == "off" and not o.rerun_file:
+        return
+    key = "output.viewer" if o.viewer != "off" else "output.rerun_file"
+    value = o.viewer if o.viewer != "off" else o.rerun_file
+    # The viewer is called from the sequential loop only.
+    check(cfg.slam.mode == "sequential", key, "off / empty with slam.mode=multiprocess", value)
+    check(
+        importlib.util.find_spec("rerun") is not None,
+        key,
+        "the rerun-sdk package to be installed (pip install 'neuv-slam[viewer]')",
+        value,
+    )
+
+
 def _outputs(cfg: Config) -> None:
+    _viewer(cfg)
     check(cfg.output.mesh_spacing > 0, "output.mesh_spacing", "> 0 metres", cfg.output.mesh_spacing)
     # The mesh lattice is the dense one (voxel_size / 2) even with map.multires=false; checked here
     # so a bad pair fails at start-up, not after the whole run.

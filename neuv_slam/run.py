@@ -68,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(e.g. fast)",
     )
     parser.add_argument(
+        "--viewer",
+        action="store_true",
+        help="show the run live in the rerun viewer (same as --set output.viewer=rerun)",
+    )
+    parser.add_argument(
         "--resume",
         metavar="RUN_DIR",
         help="continue an unfinished run in RUN_DIR, with its saved config (plus any --set)",
@@ -191,7 +196,8 @@ def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
         config_path = Path(args.config)
     else:
         raise ConfigError("give a CONFIG file (or --resume RUN_DIR)")
-    cfg = load_config(config_path, args.overrides, args.preset)
+    viewer = ["output.viewer=rerun"] if args.viewer else []
+    cfg = load_config(config_path, [*args.overrides, *viewer], args.preset)
     _check_device(cfg)
     if args.resume:
         out_dir = Path(args.resume)

@@ -21,6 +21,7 @@ from neuv_slam.datasets.base import RGBDDataset
 from neuv_slam.runs.folder import CHECKPOINT, Interrupted, load_checkpoint
 from neuv_slam.runs.monitors import Convergence, SameVolume
 from neuv_slam.runs.outputs import trajectory_metrics, write_run_outputs
+from neuv_slam.runs.viewer import open_viewer  # issue 17: live view
 from neuv_slam.slam.system import SlamSystem
 
 __all__ = ["run_sequential"]
@@ -105,9 +106,11 @@ def run_sequential(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: boo
     interrupted = False
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
     frames = dataset.frames(cfg.data.prefetch, start)
-    with _StopFlag() as stop, contextlib.closing(frames):
+    viewer = open_viewer(cfg, out_dir)  # issue 17: live view
+    with _StopFlag() as stop, contextlib.closing(frames), contextlib.closing(viewer):
         for i, frame in enumerate(frames, start):
             system.process(frame)
+            viewer.on_frame(system, frame)  # issue 17: live view
             clock.pause(same_volume.maybe_render(system, frame))
             _log_frame(system, i)
             if convergence is not None:

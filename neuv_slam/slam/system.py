@@ -94,6 +94,7 @@ class SlamSystem:
         self.tracker = Tracker(cfg.tracking, cfg.loss, cfg.seed)
         self.mapper = Mapper(self.nmap, cfg.mapping, cfg.map, cfg.loss, cfg.seed)
         self.traj = Trajectory()
+        self.tracking_loss = float("nan")  # the last frame's tracking loss (NaN: not tracked)
         self.tracking_ms: list[float] = []
         self._last: torch.Tensor | None = None
         self._prev: torch.Tensor | None = None
@@ -106,6 +107,7 @@ class SlamSystem:
         """The whole per-frame algorithm: track, map if due, record. Returns the final c2w (4, 4)."""
         fd = self.to_device(frame)
         res = self.track(fd)
+        self.tracking_loss = res.loss
         c2w = self.map(fd, res.c2w) if self.mapping_due else res.c2w
         self.record(frame, c2w, res.iter_ms)
         return c2w
