@@ -88,10 +88,12 @@ class RosbagConfig:
 
 @dataclass
 class DataConfig:
-    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic", "rosbag"] = (
+    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic", "rosbag", "realsense"] = (
         "synthetic"  # loader name
     )
-    root: str = ""  # dataset folder (unused by synthetic); rosbag: a ROS 1 .bag or ROS 2 bag folder
+    # dataset folder (unused by synthetic); rosbag: a ROS 1 .bag or ROS 2 bag folder; realsense: a
+    # RealSense Viewer .bag, "live" or a camera's serial number
+    root: str = ""
     start: int = 0  # first frame of the sequence used (index into the full sequence)
     stride: int = 1  # use every stride-th frame
     max_frames: int = -1  # number of frames used after slicing (-1 = all)

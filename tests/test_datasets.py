@@ -265,7 +265,7 @@ def test_registry_rejects_unknown_names():
     cfg = DataConfig()
     object.__setattr__(cfg, "dataset", "kitti")  # past the config's own Literal check
     with pytest.raises(
-        DatasetError, match=r"unknown dataset 'kitti'.*folder, replica, rosbag, scannet"
+        DatasetError, match=r"unknown dataset 'kitti'.*folder, realsense, replica, rosbag, scannet"
     ):
         make_dataset(cfg)
 

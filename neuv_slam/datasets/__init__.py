@@ -33,6 +33,7 @@ _MODULES = {
     "folder": "neuv_slam.datasets.folder",
     "synthetic": "neuv_slam.datasets.synthetic",
     "rosbag": "neuv_slam.datasets.rosbag",
+    "realsense": "neuv_slam.datasets.realsense",
 }
 _REGISTRY: dict[str, type[RGBDDataset]] = {}
 
