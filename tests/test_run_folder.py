@@ -126,13 +126,13 @@ def test_checkpoint_reloads_the_run(run_dir):
     assert run.indices == list(range(sf.N_FRAMES)) and run.keyframe_indices[0] == 0
 
 
-def test_plots_are_images(run_dir, dataset):
+def test_plots_are_images(run_dir):
     img = cv2.imread(str(run_dir / "plots" / "trajectory.png"))
-    assert img is not None and img.shape == (640, 640, 3)
-    k = dataset[0].intrinsics
+    # the x-y path beside the position error over time (runs/plots.py; their data: test_plots.py)
+    assert img is not None and img.shape == (640, 1280, 3)
     renders = sorted((run_dir / "plots").glob("render_*.png"))
     assert len(renders) == 2
     for path in renders:
         img = cv2.imread(str(path))
-        # input | render on top, input depth | rendered depth below
-        assert img is not None and img.shape == (2 * k.height, 2 * k.width, 3), path
+        # input | rendered | error, colour above depth, with colour bars
+        assert img is not None and img.shape[1] >= 900 and 300 <= img.shape[0] < img.shape[1], path

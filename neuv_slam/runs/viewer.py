@@ -68,7 +68,7 @@ class RerunViewer(NoViewer):
 
         self.rr = rr
         self.cfg = cfg.output
-        self.rec = rr.RecordingStream("neuv_slam", recording_id=cfg.name or None)
+        self.rec = rr.RecordingStream("neuv_slam")  # a new recording id per run: runs never merge
         sinks = []
         if spawn:
             self.rec.spawn(connect=False)
