@@ -42,6 +42,7 @@ __all__ = [
     "MappingConfig",
     "OutputConfig",
     "RenderConfig",
+    "RosbagConfig",
     "SlamConfig",
     "SyntheticConfig",
     "TrackingConfig",
@@ -73,11 +74,26 @@ class SyntheticConfig:
 
 
 @dataclass
+class RosbagConfig:
+    # Topics of a ROS 1 .bag or ROS 2 bag folder; "" = the one topic of its kind (colour: rgb8, bgr8,
+    # mono8 or compressed colour; depth: 16UC1 or 32FC1, raw or compressedDepth).
+    color_topic: str = ""  # sensor_msgs Image or CompressedImage of the colour camera
+    depth_topic: str = ""  # depth registered to the colour camera (e.g. aligned_depth_to_color)
+    camera_info_topic: str = ""  # sensor_msgs CameraInfo of the colour camera ("" = auto)
+    # Optional ground truth: a PoseStamped or TransformStamped topic of the colour camera's optical
+    # frame in the world, or a TUM trajectory file (timestamp tx ty tz qx qy qz qw); not both.
+    pose_topic: str = ""
+    gt_file: str = ""
+
+
+@dataclass
 class DataConfig:
-    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic"] = (
+    dataset: Literal["replica", "scannet", "tum", "folder", "synthetic", "rosbag", "realsense"] = (
         "synthetic"  # loader name
     )
-    root: str = ""  # dataset folder (unused by synthetic)
+    # dataset folder (unused by synthetic); rosbag: a ROS 1 .bag or ROS 2 bag folder; realsense: a
+    # RealSense Viewer .bag, "live" or a camera's serial number
+    root: str = ""
     start: int = 0  # first frame of the sequence used (index into the full sequence)
     stride: int = 1  # use every stride-th frame
     max_frames: int = -1  # number of frames used after slicing (-1 = all)
@@ -91,13 +107,14 @@ class DataConfig:
     depth_scale: float | None = None  # raw depth units per metre override (None = dataset default)
     max_depth: float = 0.0  # depth beyond this is set invalid, metres (0 = keep all)
     crop_edge: int = 0  # pixels cropped at each border before downscaling (intrinsics shifted)
-    max_time_diff: float = 0.02  # TUM rgb/depth/GT association tolerance, seconds
+    max_time_diff: float = 0.02  # TUM / ROS bag rgb/depth/GT association tolerance, seconds
     undistort: bool = False  # undistort rgb and depth with the lens distortion before use
     distortion: list[float] | None = None  # OpenCV coefficients k1 k2 p1 p2 [k3] (None = dataset's)
     prefetch: int = 0  # frames loaded ahead in a background thread (0 = off)
     synthetic: SyntheticConfig = dataclasses.field(
         default_factory=SyntheticConfig
     )  # built-in scene options
+    rosbag: RosbagConfig = dataclasses.field(default_factory=RosbagConfig)  # ROS bag options
 
 
 @dataclass
@@ -167,8 +184,8 @@ class TrackingConfig:
     # min_hits of its rays hit the map, or when tracking moved it more than max_step_m /
     # max_step_deg; it is retried from the other start candidates, then kept at the prediction
     # and neither mapped nor made a keyframe.
-    lost_loss_factor: float = 4.0
-    lost_resid_factor: float = 4.0
+    lost_loss_factor: float = 5.0
+    lost_resid_factor: float = 5.0
     min_hits: float = 0.2
     max_step_m: float = 0.5
     max_step_deg: float = 45.0
@@ -234,6 +251,14 @@ class OutputConfig:
     # colour timestamps, as NICE-SLAM, Vox-Fusion and the paper report TUM. Changes only datasets
     # whose two images have different timestamps (TUM); slam/outputs.estimate_arrays.
     retime_trajectory: bool = False
+    # Live view with rerun (pip install 'neuv-slam[viewer]'; sequential mode): "rerun" spawns the
+    # viewer (also `--viewer`); rerun_file saves a recording (.rrd, relative to the run folder).
+    viewer: Literal["off", "rerun"] = "off"
+    rerun_file: str = ""
+    viewer_render_every: int = (
+        25  # frames between rendered views logged (0 = none; ~1 s each on CPU)
+    )
+    viewer_voxels_every: int = 10  # frames between voxel centres logged (0 = none)
 
 
 @dataclass

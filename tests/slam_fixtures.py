@@ -26,6 +26,7 @@ import torch
 from neuv_slam.config import Config, load_config
 from neuv_slam.datasets import make_dataset
 from neuv_slam.runs.runner import run_slam
+from neuv_slam.slam.trajectory import on_keyframes
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO = REPO / "configs" / "demo.yaml"
@@ -154,6 +155,13 @@ def assert_gone(pids: list[int], timeout: float = 5.0) -> None:
 
 def final_state(run_dir: Path) -> dict:
     return torch.load(run_dir / "checkpoint.pt", weights_only=True, map_location="cpu")
+
+
+def estimate(run_dir: Path) -> np.ndarray:
+    """(N, 4, 4) what traj_est.* must hold: the checkpoint's poses on its refined keyframes."""
+    state = final_state(run_dir)
+    keyframes = {k["index"]: k["c2w"].double().numpy() for k in state["mapper"]["keyframes"]}
+    return on_keyframes(poses(run_dir), state["traj"]["indices"], keyframes)
 
 
 def poses(run_dir: Path) -> np.ndarray:

@@ -105,7 +105,8 @@ def test_tum_run_writes_tracked_poses_and_retimes_them_on_request(tum_dir, tmp_p
         stamps, _ = read_tum(out / "traj_est.tum")
         np.testing.assert_array_equal(stamps, ds.timestamps)
         np.testing.assert_array_equal(ckpt["depth_timestamps"], ds.depth_timestamps)
-        written[retime] = (np.stack(ckpt["c2w"]), read_matrices(out / "traj_est.txt"))
+        # traj_est.* hold the poses on the refined keyframes (sf.estimate), moved in time or not.
+        written[retime] = (sf.estimate(out), read_matrices(out / "traj_est.txt"))
     tracked, as_tracked = written[False]
     np.testing.assert_allclose(as_tracked, tracked, atol=1e-9)  # the default: NICE-SLAM's
     tracked, retimed = written[True]

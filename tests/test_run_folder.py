@@ -75,10 +75,13 @@ def test_trajectories_read_back_by_evo(run_dir, dataset):
     assert est.num_poses == gt.num_poses == sf.N_FRAMES
     # The synthetic scene has no timestamps: the frame index stands in.
     np.testing.assert_array_equal(est.timestamps, np.arange(sf.N_FRAMES, dtype=float))
-    exact = sf.poses(run_dir)
+    exact = sf.estimate(run_dir)
+    online = file_interface.read_tum_trajectory_file(str(run_dir / "traj_online.tum"))
+    np.testing.assert_allclose(online.positions_xyz, sf.poses(run_dir)[:, :3, 3], atol=1e-9)
     np.testing.assert_allclose(est.positions_xyz, exact[:, :3, 3], atol=1e-9)
-    # Quaternions re-orthonormalise rotations computed in float32 (off by up to ~3e-7).
-    np.testing.assert_allclose(np.stack(est.poses_se3), exact, atol=1e-6)
+    # Quaternions re-orthonormalise rotations computed in float32 and composed with the refined
+    # keyframe's (off by up to ~1e-6).
+    np.testing.assert_allclose(np.stack(est.poses_se3), exact, atol=5e-6)
     np.testing.assert_allclose(read_matrices(run_dir / "traj_est.txt"), exact, atol=1e-9)
     gt_exact = np.stack([dataset[i].c2w_gt for i in range(sf.N_FRAMES)])
     np.testing.assert_allclose(np.stack(gt.poses_se3), gt_exact, atol=1e-9)
@@ -126,13 +129,13 @@ def test_checkpoint_reloads_the_run(run_dir):
     assert run.indices == list(range(sf.N_FRAMES)) and run.keyframe_indices[0] == 0
 
 
-def test_plots_are_images(run_dir, dataset):
+def test_plots_are_images(run_dir):
     img = cv2.imread(str(run_dir / "plots" / "trajectory.png"))
-    assert img is not None and img.shape == (640, 640, 3)
-    k = dataset[0].intrinsics
+    # the x-y path beside the position error over time (runs/plots.py; their data: test_plots.py)
+    assert img is not None and img.shape == (640, 1280, 3)
     renders = sorted((run_dir / "plots").glob("render_*.png"))
     assert len(renders) == 2
     for path in renders:
         img = cv2.imread(str(path))
-        # input | render on top, input depth | rendered depth below
-        assert img is not None and img.shape == (2 * k.height, 2 * k.width, 3), path
+        # input | rendered | error, colour above depth, with colour bars
+        assert img is not None and img.shape[1] >= 900 and 300 <= img.shape[0] < img.shape[1], path

@@ -32,6 +32,8 @@ _MODULES = {
     "tum": "neuv_slam.datasets.tum",
     "folder": "neuv_slam.datasets.folder",
     "synthetic": "neuv_slam.datasets.synthetic",
+    "rosbag": "neuv_slam.datasets.rosbag",
+    "realsense": "neuv_slam.datasets.realsense",
 }
 _REGISTRY: dict[str, type[RGBDDataset]] = {}
 

@@ -26,6 +26,7 @@ from neuv_slam.runs.folder import CHECKPOINT, Interrupted, RunFailed, load_check
 from neuv_slam.runs.monitors import Convergence, SameVolume
 from neuv_slam.runs.outputs import trajectory_metrics, write_run_outputs
 from neuv_slam.runs.signals import StopFlag
+from neuv_slam.runs.viewer import NoViewer, open_viewer
 from neuv_slam.slam.system import SlamSystem
 
 __all__ = ["run_sequential"]
@@ -91,11 +92,11 @@ def _process_frames(
     dataset: RGBDDataset,
     cfg: Config,
     clock: _Clock,
-    monitors: tuple[SameVolume, Convergence | None],
+    monitors: tuple[SameVolume, Convergence | None, NoViewer],
     stop: StopFlag,
 ) -> _Stop | None:
     """The frame loop; returns why it stopped early, or None once every frame is processed."""
-    same_volume, convergence = monitors
+    same_volume, convergence, viewer = monitors
     start = system.frames_done
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
     frames = dataset.frames(cfg.data.prefetch, start)
@@ -106,6 +107,7 @@ def _process_frames(
             try:
                 frame = next(frames)
                 system.process(frame)
+                viewer.on_frame(system, frame)
                 clock.pause(same_volume.maybe_render(system, frame))
                 if convergence is not None:
                     clock.pause(convergence.maybe_render(system, clock.run_s()))
@@ -151,8 +153,10 @@ def run_sequential(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: boo
     if cfg.eval.convergence_every_s > 0:
         convergence = Convergence(cfg, dataset, out_dir, wall_before)
     same_volume = SameVolume(cfg, out_dir, resume)
-    with StopFlag() as stop:
-        stopped = _process_frames(system, dataset, cfg, clock, (same_volume, convergence), stop)
+    viewer = open_viewer(cfg, out_dir)
+    with StopFlag() as stop, contextlib.closing(viewer):
+        monitors = (same_volume, convergence, viewer)
+        stopped = _process_frames(system, dataset, cfg, clock, monitors, stop)
         if stopped is None:
             stopped = _finish(system, stop)
     metrics = write_run_outputs(

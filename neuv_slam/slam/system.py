@@ -51,6 +51,7 @@ class SlamSystem:
         self.tracker = Tracker(cfg.tracking, cfg.loss, cfg.seed)
         self.mapper = Mapper(self.nmap, cfg.mapping, cfg.map, cfg.loss, cfg.seed)
         self.traj = Trajectory()
+        self.tracking_loss = float("nan")  # the last frame's tracking loss (NaN: not tracked)
         self.tracking_ms: list[float] = []
         self._last: torch.Tensor | None = None
         self._prev: torch.Tensor | None = None
@@ -67,6 +68,7 @@ class SlamSystem:
         """The whole per-frame algorithm: track, map if due, record. Returns the final c2w (4, 4)."""
         fd = self.to_device(frame)
         res = self.track(fd)
+        self.tracking_loss = res.loss
         c2w = res.c2w
         if self.mapping_due and res.skipped is None:
             c2w = self.map(fd, c2w)
