@@ -77,8 +77,8 @@ def test_a_frame_without_depth_is_skipped_with_the_predicted_pose(tmp_path, make
     skipped = metrics["skipped_frames"]
     assert skipped["count"] == 1 and skipped["frames"][0]["frame"] == 2
     assert "valid depth at 0 of" in skipped["frames"][0]["reason"]
-    poses = np.loadtxt(out / "traj_est.txt").reshape(-1, 4, 4)
-    np.testing.assert_array_equal(poses[2], poses[1])  # tracking.motion: zero
+    online = sf.poses(out)  # the poses as booked, exact
+    np.testing.assert_array_equal(online[2], online[1])  # the prediction of tracking.motion: zero
     assert "frame 2 skipped" in (out / "log.txt").read_text()
 
 

@@ -25,6 +25,12 @@ __all__ = ["NeuralMap", "RayRender"]
 
 # The field's generator is seeded with seed + this; the tracker's with seed, the mapper's seed + 1.
 FIELD_SEED_OFFSET = 2
+# Training rays end this many truncations behind their observed depth: just past the truncation
+# band behind the surface, which the SDF loss and the rendering weights need.
+FAR_TRUNCATIONS = 2.0
+# Metres: the outlier test's median residual is at least this, so that a batch fitting almost
+# perfectly does not drop every ray with a millimetre of error.
+OUTLIER_FLOOR_M = 1e-3
 
 
 @dataclass
@@ -170,7 +176,7 @@ class NeuralMap:
 
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:
         """Far bound of rays with observed distance t_gt (R,): just past the truncation band behind it."""
-        return t_gt + 2.0 * self.render_cfg.truncation
+        return t_gt + FAR_TRUNCATIONS * self.render_cfg.truncation
 
     def train_near(self, t_gt: torch.Tensor) -> torch.Tensor:
         """Near bound of rays with observed distance t_gt (R,): the camera, or `render.near_margin`
@@ -200,7 +206,7 @@ class NeuralMap:
         mask = torch.ones_like(t_gt, dtype=torch.bool)
         if outlier_factor > 0 and k.numel() > 0:
             resid = (rr.out.depth.detach() - t_gt).abs()
-            mask = resid <= outlier_factor * resid.median().clamp_min(1e-3)
+            mask = resid <= outlier_factor * resid.median().clamp_min(OUTLIER_FLOOR_M)
         loss, parts = total_loss(
             rr.out,
             rr.sdf,
