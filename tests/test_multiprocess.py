@@ -15,6 +15,7 @@ import time
 
 import pytest
 import slam_fixtures as sf
+import torch
 
 from neuv_slam.datasets import make_dataset
 from neuv_slam.runs.folder import is_complete
@@ -149,3 +150,42 @@ def test_children_leave_when_the_parent_dies(tmp_path, cache):
     proc.kill()
     proc.wait(timeout=10)
     sf.assert_gone(sf.child_pids(out / "log.txt"), timeout=10)
+
+
+@pytest.mark.parametrize("optimizer", ["sparse_adam", "adam"])
+def test_map_deltas_keep_a_copy_equal_to_the_map(tmp_path_factory, optimizer):
+    """The two-process mode's map sharing, in one process: a copy loaded once (version 0), then
+    given NeuralMap.delta after every mapping step, equals the mapper's map every time (arrays,
+    every used field row, decoder), and a delta holds only what changed (sparse gradients)."""
+    from neuv_slam.slam.system import SlamSystem
+
+    cache = sf.scene_cache(tmp_path_factory)
+    cfg = sf.slam_config(cache, "mapping.iters=3", f"mapping.vertex_optimizer={optimizer}")
+    ds = make_dataset(cfg.data)
+    mapper, copy = SlamSystem(cfg, "cpu"), SlamSystem(cfg, "cpu")
+    mapper.process(ds[0])
+    copy.nmap.load_state_dict(mapper.nmap.state_dict())
+    since = mapper.nmap.hmv.counts()
+    mapper.mapper.record_changes()
+    for i in range(1, 6):
+        mapper.process(ds[i])
+        delta = mapper.nmap.delta(since, mapper.mapper.changed_rows())
+        since = mapper.nmap.hmv.counts()
+        copy.nmap.apply_delta(delta)
+        a, b = mapper.nmap, copy.nmap
+        for name in ("sparse_keys", "dense_keys", "sparse_vertices", "dense_vertices"):
+            assert torch.equal(getattr(a.hmv, name), getattr(b.hmv, name)), name
+        assert torch.equal(a.hmv.vertex_coords, b.hmv.vertex_coords)
+        n = a.hmv.num_vertices
+        assert torch.equal(a.field.sdf_raw[:n], b.field.sdf_raw[:n])
+        assert torch.equal(a.field.feat[:n], b.field.feat[:n])
+        for (k, p), q in zip(
+            a.field.decoder.state_dict().items(), b.field.decoder.state_dict().values(), strict=True
+        ):
+            assert torch.equal(p, q), k
+        probe = a.hmv.vertex_positions(torch.arange(n))[:50] + 0.01
+        assert torch.equal(a.hmv.locate(probe)[1], b.hmv.locate(probe)[1])  # the index too
+        if optimizer == "sparse_adam":
+            assert delta["ids"].numel() < n  # only what changed
+        else:
+            assert delta["ids"].numel() == n

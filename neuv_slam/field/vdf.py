@@ -296,6 +296,20 @@ class VoxelField(nn.Module):
         with torch.no_grad():
             self.sdf_raw[vertex_ids.to(self.sdf_raw.device), 0] = s.to(self.sdf_raw.device)
 
+    def rows(self, vertex_ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Copies of the raw SDF (K, 1) and features (K, F) of vertex rows (K,) int64."""
+        with torch.no_grad():
+            return {
+                "sdf_raw": self.sdf_raw[vertex_ids].clone(),
+                "feat": self.feat[vertex_ids].clone(),
+            }
+
+    def set_rows(self, vertex_ids: torch.Tensor, rows: dict[str, torch.Tensor]) -> None:
+        """Write rows as `rows` gave them (another field's): vertex_ids (K,) int64 < capacity."""
+        with torch.no_grad():
+            self.sdf_raw[vertex_ids] = rows["sdf_raw"].to(self.sdf_raw.device)
+            self.feat[vertex_ids] = rows["feat"].to(self.feat.device)
+
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """As ``nn.Module.load_state_dict``, first resizing ``sdf_raw``/``feat`` to the saved capacity."""
         for name in ("sdf_raw", "feat"):

@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import torch
 
+from neuv_slam.map.arrays import ARRAYS, check_arrays
 from neuv_slam.map.keys import (
     CORNER_OFFSETS,
     MAX_ABS_KEY,
@@ -36,14 +37,6 @@ __all__ = ["AllocResult", "HashMV"]
 # Corners of a dense voxel reach key + 1 and of a sparse voxel 2 * (key >> 1) + 2; keeping dense keys within
 # +-(MAX_ABS_KEY - 3) keeps every corner packable (about +-105 km at 0.1 m).
 _MAX_DENSE_KEY = MAX_ABS_KEY - 3
-# The arrays that define a map (widths); everything else is an index rebuilt from them.
-_ARRAYS = {
-    "sparse_keys": 3,
-    "dense_keys": 3,
-    "sparse_vertices": 8,
-    "dense_vertices": 8,
-    "vertex_coords": 3,
-}
 
 
 class AllocResult(NamedTuple):
@@ -315,11 +308,9 @@ class HashMV:
 
     # -- persistence and bookkeeping -------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """voxel_size, multires and the arrays of ``_ARRAYS`` (copies); indices are rebuilt on load."""
+        """voxel_size, multires and the arrays of ``ARRAYS`` (copies); indices are rebuilt on load."""
         d: dict = {"voxel_size": self.voxel_size, "multires": self.multires}
-        d.update(
-            {n: getattr(self, n).clone(memory_format=torch.contiguous_format) for n in _ARRAYS}
-        )
+        d.update({n: getattr(self, n).clone(memory_format=torch.contiguous_format) for n in ARRAYS})
         return d
 
     @classmethod
@@ -329,46 +320,44 @@ class HashMV:
         Raises ValueError for a missing entry, a wrong shape, repeated keys, or corner ids that disagree
         with the voxel keys and vertex coordinates.
         """
-        missing = [n for n in ("voxel_size", "multires", *_ARRAYS) if n not in d]
-        if missing:
-            raise ValueError(f"HashMV.from_state_dict: missing entries {missing}")
-        device = torch.device(device) if device is not None else d["sparse_keys"].device
-        t = {n: d[n].to(device, torch.int64) for n in _ARRAYS}
-        count = {n: t[n].shape[0] for n in ("sparse_keys", "dense_keys", "vertex_coords")}
-        rows_like = {"sparse_vertices": "sparse_keys", "dense_vertices": "dense_keys"}
-        for n, width in _ARRAYS.items():
-            expect = (count[rows_like.get(n, n)], width)
-            if tuple(t[n].shape) != expect:
-                raise ValueError(
-                    f"HashMV.from_state_dict: '{n}' has shape {tuple(t[n].shape)}, expected {expect}"
-                )
-        for n in count:
-            if torch.unique(pack_keys(t[n])).numel() != count[n]:
-                raise ValueError(f"HashMV.from_state_dict: '{n}' holds repeated entries")
-        nv = count["vertex_coords"]
-        m = cls(float(d["voxel_size"]), bool(d["multires"]), device, max(1024, *count.values()))
-        for n, expect in (
-            ("sparse_vertices", 2 * t["sparse_keys"][:, None, :] + 2 * m._corners),
-            ("dense_vertices", t["dense_keys"][:, None, :] + m._corners),
-        ):
-            ids = t[n]
-            if ids.numel() and bool(((ids < 0) | (ids >= nv)).any()):
-                raise ValueError(f"HashMV.from_state_dict: '{n}' holds ids outside [0, {nv})")
-            if not torch.equal(t["vertex_coords"][ids], expect):
-                raise ValueError(
-                    f"HashMV.from_state_dict: '{n}' disagrees with the voxel keys and 'vertex_coords'"
-                )
-        index = m._index
+        if device is None:
+            device = d["sparse_keys"].device if "sparse_keys" in d else "cpu"
+        device = torch.device(device)
+        t = check_arrays(d, device, CORNER_OFFSETS.to(device))
+        m = cls(
+            float(d["voxel_size"]), bool(d["multires"]), device, max(1024, *map(len, t.values()))
+        )
+        m.append(t)
+        return m
+
+    def counts(self) -> tuple[int, int, int]:
+        """(sparse voxels, dense voxels, vertices): where `rows_since` starts."""
+        return self.num_sparse, self.num_dense, self.num_vertices
+
+    def rows_since(self, counts: tuple[int, int, int]) -> dict[str, torch.Tensor]:
+        """The rows of the arrays of ``ARRAYS`` added since the map held `counts` (copies): what
+        another map that held the same rows then needs (``append``) to equal this one. O(rows)."""
+        s, d, v = counts
+        start = {"sparse_keys": s, "dense_keys": d, "sparse_vertices": s, "dense_vertices": d}
+        start["vertex_coords"] = v
+        return {n: getattr(self, n)[start[n] :].clone() for n in ARRAYS}
+
+    def append(self, rows: dict[str, torch.Tensor]) -> None:
+        """Append voxels and vertices given as rows of the arrays of ``ARRAYS`` with the ids that
+        follow this map's (as ``rows_since`` of a map with the same earlier rows gives them; what
+        ``allocate`` added, in the same order). Not checked: the rows come from a HashMV."""
+        t = {n: rows[n].to(self.device, torch.int64) for n in ARRAYS}
+        index = self._index
+        ns, nd = self.num_sparse, self.num_dense
         index.add_vertices(pack_keys(t["vertex_coords"]), t["vertex_coords"])
         index.add_voxels(0, t["sparse_keys"], t["sparse_vertices"])
         index.add_voxels(1, t["dense_keys"], t["dense_vertices"])
         index.index_voxels(
             t["dense_keys"],
-            torch.arange(count["dense_keys"], device=device),
+            nd + torch.arange(t["dense_keys"].shape[0], device=self.device),
             t["sparse_keys"],
-            torch.arange(count["sparse_keys"], device=device),
+            ns + torch.arange(t["sparse_keys"].shape[0], device=self.device),
         )
-        return m
 
     def memory_stats(self) -> dict:
         """Voxel counts per level, vertices, occupied sparse cells, and MB held by indices and id arrays

@@ -5,12 +5,14 @@ CUDA and with torch's thread pools) and only supervises: it relays their progres
 progress bar, and writes the run folder from the state the mapper hands back at the end. The
 children's code is in neuv_slam/runs/workers.py.
 
-Sharing. The mapper owns the map. After each mapping step it publishes a snapshot (a clone of the
-hashMV arrays and VDF parameters) with a version number on a queue; torch.multiprocessing moves the
-snapshot into shared memory (CPU) or passes CUDA IPC handles (GPU), so the data is not pickled. A
-fresh snapshot per version is also what makes map growth work across processes: grown tensors are
-simply new tensors, and the tracker never sees a half-updated or half-grown map. The tracker loads
-the newest version it has received before each frame. Messages the other way (tracked poses) and
+Sharing. The mapper owns the map. It sends the whole map once (version 0), then after each mapping
+step only what changed (NeuralMap.delta: the voxels and vertices added, the field rows the
+optimiser changed, the small decoder) with the next version number, on a queue; torch.multiprocessing
+moves the tensors into shared memory (CPU) or passes CUDA IPC handles (GPU), so the data is not
+pickled. The tracker applies every delta in order (NeuralMap.apply_delta) to its own copy, which
+then equals the mapper's map of that version: the cost per frame follows the changes, not the map's
+size, and the tracker never sees a half-updated or half-grown map. With dense vertex gradients
+(`mapping.vertex_optimizer: adam`) every row may change, and a delta holds the whole field. Messages the other way (tracked poses) and
 the final state are plain pickled data, so that no tensor's lifetime depends on a process that
 may already have exited (a CPU tensor sent through a queue is fetched from its sender on receipt).
 
@@ -277,6 +279,9 @@ def _sync_metrics(cfg: Config, tracked: list[dict]) -> dict:
         "lags": lags,
         "map_versions": [t["version"] for t in tracked],
         "map_vertices": [t["vertices"] for t in tracked],
+        # the tracker's time applying map versions before each frame (NeuralMap.apply_delta)
+        "apply_ms": [t["sync_ms"] for t in tracked],
+        "apply_ms_mean": sum(t["sync_ms"] for t in tracked) / len(tracked) if tracked else None,
     }
 
 

@@ -99,22 +99,32 @@ class _MapView:
         self.link = link
         self.version = -1
         self.first: dict | None = None
+        self.sync_ms = 0.0  # spent applying map versions since the last frame
 
     def refresh(self, block: bool) -> None:
-        snap = None
+        """Apply every map version received so far, in order (block: wait for one, briefly)."""
+        snaps = []
         try:
-            snap = self.link.maps.get(timeout=POLL_S) if block else self.link.maps.get_nowait()
+            snaps.append(
+                self.link.maps.get(timeout=POLL_S) if block else self.link.maps.get_nowait()
+            )
             while True:
-                snap = self.link.maps.get_nowait()
+                snaps.append(self.link.maps.get_nowait())
         except queue.Empty:
             pass
         except (EOFError, OSError) as e:  # shared memory is fetched from its sender on receipt
-            raise RuntimeError("lost a map snapshot in transit: did the mapper exit?") from e
-        if snap is not None and snap["version"] > self.version:
-            self.system.nmap.load_state_dict(snap["nmap"])
+            raise RuntimeError("lost a map version in transit: did the mapper exit?") from e
+        t0 = time.perf_counter()
+        for snap in snaps:
+            if "nmap" in snap:  # version 0: the whole map, and where to start
+                self.system.nmap.load_state_dict(snap["nmap"])
+                self.first = snap
+            elif snap["version"] != self.version + 1:
+                raise RuntimeError(f"map version {snap['version']} after {self.version}: one lost")
+            else:
+                self.system.nmap.apply_delta(snap["delta"])
             self.version = snap["version"]
-        if snap is not None and "start" in snap:
-            self.first = snap  # version 0 says where to start
+        self.sync_ms += (time.perf_counter() - t0) * 1000
 
     def wait_for(self, version: int) -> None:
         while self.version < version:
@@ -154,7 +164,8 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
         link.track.put({**msg, "retries": res.retries})
         hmv = system.nmap.hmv
         info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
-        link.events.put(("tracked", info))
+        link.events.put(("tracked", {**info, "sync_ms": view.sync_ms}))
+        view.sync_ms = 0.0
     link.track.put(None)
     link.track.close()
     link.track.join_thread()  # the mapper must get every pose and the end marker
@@ -171,12 +182,35 @@ def _clone(x):
     return x
 
 
-def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> None:
-    """The mapper: bootstrap on frame 0 (or load `checkpoint`), publish version 0, then integrate and
-    map each tracked pose, publishing a snapshot per mapping step; finally hand over the state."""
+class _Publisher:
+    """The mapper's side of the map's versions: the whole map as version 0, then deltas."""
+
+    def __init__(self, system: SlamSystem, link: Link) -> None:
+        self.system = system
+        self.link = link
+        self.version = 0
+        nmap = system.nmap
+        upto = system.frames_done - 1
+        first = {"version": 0, "upto": upto, "nmap": _clone(nmap.state_dict())}
+        last, prev = system.last_pose.cpu(), _clone(system.prev_pose)
+        link.maps.put({**first, "start": system.frames_done, "last": last, "prev": prev})
+        self.since = nmap.hmv.counts()
+        system.mapper.record_changes()
+
+    def publish(self, upto: int) -> None:
+        """The next version: what changed since the last one (NeuralMap.delta)."""
+        nmap = self.system.nmap
+        delta = nmap.delta(self.since, self.system.mapper.changed_rows())
+        self.since = nmap.hmv.counts()
+        self.version += 1
+        self.link.maps.put({"version": self.version, "upto": upto, "delta": delta})
+
+
+def _start_mapper(cfg: Config, device: str, checkpoint: str | None, fail_at: int | None):
+    """The mapper's system after frame 0 (or from `checkpoint`), the dataset and the run time
+    spent before a resume."""
     dataset = make_dataset(cfg.data)
     system = SlamSystem(cfg, device)
-    fail_at = _fail_at("mapper")
     wall_before = 0.0
     if checkpoint:
         state = load_checkpoint(checkpoint, device)
@@ -185,17 +219,19 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
     else:
         _maybe_fail("mapper", fail_at, 0)
         system.process(dataset[0])  # frame 0 anchors the map: no tracking
-    version, upto = 0, system.frames_done - 1
+    return system, dataset, wall_before
+
+
+def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> None:
+    """The mapper: bootstrap on frame 0 (or load `checkpoint`), publish version 0, then integrate and
+    map each tracked pose, publishing a delta per mapping step; finally hand over the state."""
+    fail_at = _fail_at("mapper")
+    system, dataset, wall_before = _start_mapper(cfg, device, checkpoint, fail_at)
+    upto = system.frames_done - 1
     frames = dataset.frames(cfg.data.prefetch, system.frames_done)
-
-    def publish(**extra) -> None:
-        snap = {"version": version, "upto": upto, "nmap": _clone(system.nmap.state_dict())}
-        link.maps.put({**snap, **extra})
-
-    last = system.last_pose.cpu()
-    publish(start=system.frames_done, last=last, prev=_clone(system.prev_pose))
+    versions = _Publisher(system, link)
     with link.progress.get_lock():
-        link.progress[0], link.progress[1] = upto, version
+        link.progress[0], link.progress[1] = upto, versions.version
     while not link.stop.is_set():
         if link.leaving():
             raise _Leave
@@ -216,15 +252,14 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
             c2w = system.map(system.to_device(frame), c2w)
         system.record(frame, c2w, msg["iter_ms"], msg["skipped"], msg["retries"])
         upto = i
-        if mapped:
-            version += 1
-            publish()  # before the progress, so the version the tracker waits for is on its way
+        if mapped:  # before the progress, so the version the tracker waits for is on its way
+            versions.publish(upto)
         with link.progress.get_lock():
-            link.progress[0], link.progress[1] = upto, version
+            link.progress[0], link.progress[1] = upto, versions.version
         hmv = system.nmap.hmv
         info = {"index": i, "mapped": mapped, "sparse": hmv.num_sparse, "dense": hmv.num_dense}
         link.events.put(("mapped", {**info, "keyframes": len(system.mapper.keyframes)}))
-    link.maps.cancel_join_thread()  # snapshots nobody will read must not hold the exit
+    link.maps.cancel_join_thread()  # versions nobody will read must not hold the exit
     buf = io.BytesIO()
     torch.save(system.state_dict(), buf)
     link.events.put(("result", {"state": buf.getvalue(), "wall_before": wall_before}))

@@ -151,6 +151,7 @@ class Mapper:
         self.iter_ms: list[float] = []
         self.optimizers = field_optimizers(self.nmap.field, self.cfg)
         self._paused: dict | None = None  # a refinement stopped midway (refine_keyframes)
+        self._changed: list[torch.Tensor | None] | None = None  # record_changes
 
     def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
         h, w = frame.depth.shape
@@ -232,11 +233,43 @@ class Mapper:
         if pose_opt is not None:
             pose_opt.zero_grad(set_to_none=True)
         loss.backward()
+        if self._changed is not None:
+            self._changed.append(self._rows_with_gradients())
         for opt in self.optimizers:
             opt.step()
         if pose_opt is not None:
             pose_opt.step()
         self.iter_ms.append((time.perf_counter() - t0) * 1000)
+
+    def _rows_with_gradients(self) -> torch.Tensor | None:
+        """Vertex rows (K,) int64 the vertex optimiser's next step may change: those in the sparse
+        gradients (SparseAdam leaves the others as they are); None with dense gradients (all)."""
+        field = self.nmap.field
+        rows = []
+        for p in (field.sdf_raw, field.feat):
+            if p.grad is None:
+                continue
+            if not p.grad.is_sparse:
+                return None
+            rows.append(p.grad._indices()[0])
+        return (
+            torch.cat(rows) if rows else torch.zeros(0, dtype=torch.int64, device=self.nmap.device)
+        )
+
+    def record_changes(self) -> None:
+        """From now on remember which vertex rows the optimiser changes (changed_rows)."""
+        self._changed = []
+
+    def changed_rows(self) -> torch.Tensor | None:
+        """(K,) int64 sorted vertex rows the optimiser changed since the last call (or since
+        record_changes), None when it may have changed every row (dense gradients:
+        mapping.vertex_optimizer adam). What the two-process mode sends of the field."""
+        rows, self._changed = self._changed, []
+        if rows is None or any(r is None for r in rows):
+            return None
+        if not rows:
+            return torch.zeros(0, dtype=torch.int64, device=self.nmap.device)
+        return torch.unique(torch.cat(rows))
 
     def refine_keyframes(self, iters: int, stop: Callable[[], bool] = lambda: False) -> bool:
         """Global refinement after the last frame: `iters` steps of the field and of every keyframe

@@ -256,6 +256,33 @@ class NeuralMap:
     def state_dict(self) -> dict:
         return {"hmv": self.hmv.state_dict(), "field": self.field.state_dict()}
 
+    def delta(self, since: tuple[int, int, int], changed: torch.Tensor | None) -> dict:
+        """What a map that equalled this one when it held `since` (HashMV.counts) needs to equal it
+        again (apply_delta): the voxels and vertices added since, the field rows changed (changed:
+        (K,) int64 rows the optimiser changed, None = all) and those of the new vertices, and the
+        decoder. O(changes), not O(map), unless changed is None (dense vertex gradients)."""
+        n = self.hmv.num_vertices
+        new = torch.arange(since[2], n, device=self.device)
+        if changed is None:
+            ids = torch.arange(n, device=self.device)
+        else:
+            ids = torch.unique(torch.cat([changed.to(self.device), new]))
+        decoder = {k: v.detach().clone() for k, v in self.field.decoder.state_dict().items()}
+        return {
+            "map_rows": self.hmv.rows_since(since),
+            "ids": ids,
+            "field_rows": self.field.rows(ids),
+            "capacity": self.field.capacity,
+            "decoder": decoder,
+        }
+
+    def apply_delta(self, delta: dict) -> None:
+        """Make this map equal the one `delta` came from (see `delta`)."""
+        self.hmv.append(delta["map_rows"])
+        self.field.ensure_capacity(delta["capacity"])
+        self.field.set_rows(delta["ids"].to(self.device), delta["field_rows"])
+        self.field.decoder.load_state_dict(delta["decoder"])
+
     def load_state_dict(self, state: dict) -> None:
         self.hmv = HashMV.from_state_dict(state["hmv"], device=self.device)
         self.field.load_state_dict(state["field"])
