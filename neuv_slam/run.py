@@ -256,8 +256,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFailed as e:  # outputs so far and a checkpoint are written: resumable
         print(f"error: {e}", file=sys.stderr)
         return 2 if isinstance(e.__cause__, ConfigError | DatasetError) else 1
-    except RuntimeError as e:  # e.g. a failed tracker/mapper process
-        print(f"error: {e}\n(run folder {out_dir} left unfinished)", file=sys.stderr)
+    except RuntimeError as e:  # e.g. a failed tracker/mapper process: its traceback to log.txt
+        logging.getLogger("neuv_slam").error("%s", e)
+        lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()] or [repr(e)]
+        cause = f" ({lines[-1]})" if len(lines) > 1 else ""
+        print(
+            f"error: {lines[0].rstrip(':')}{cause}; details in {out_dir / 'log.txt'}, run folder left "
+            "unfinished",
+            file=sys.stderr,
+        )
         return 1
     finally:
         _close_log(log_handler)

@@ -189,3 +189,21 @@ def test_map_deltas_keep_a_copy_equal_to_the_map(tmp_path_factory, optimizer):
             assert delta["ids"].numel() < n  # only what changed
         else:
             assert delta["ids"].numel() == n
+
+
+def test_sigterm_stops_the_two_process_run_as_ctrl_c_does():
+    """The parent's handler takes SIGTERM as it takes SIGINT: the stop event is set (then the run
+    writes its outputs and a checkpoint, test_sigint_*), and a second signal aborts."""
+    import threading
+
+    from neuv_slam.runs.multiprocess import _sigint_sets
+
+    event = threading.Event()
+    with _sigint_sets(event):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert event.is_set()
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

@@ -94,7 +94,8 @@ def split_threads(total: int) -> tuple[int, int]:
 
 @contextmanager
 def _sigint_sets(event):
-    """SIGINT sets `event` (a second one raises KeyboardInterrupt); no-op off the main thread."""
+    """SIGINT or SIGTERM sets `event` (a second one raises KeyboardInterrupt); no-op off the main
+    thread."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -103,13 +104,15 @@ def _sigint_sets(event):
         if event.is_set():
             raise KeyboardInterrupt
         event.set()
-        log.warning("SIGINT: stopping after the mapper's current frame, then writing outputs")
+        name = signal.Signals(signum).name
+        log.warning("%s: stopping after the mapper's current frame, then writing outputs", name)
 
-    old = signal.signal(signal.SIGINT, handler)
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        for s, handler_before in old.items():
+            signal.signal(s, handler_before)
 
 
 def _start_ignoring_sigint(procs: dict) -> None:
@@ -335,7 +338,7 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
         _join(procs)
     system = _handed_over(cfg, result, len(dataset), link.stop.is_set())
     interrupted = system.frames_done < len(dataset)
-    reason = "interrupted (SIGINT) during the frames"
+    reason = "interrupted (SIGINT or SIGTERM) during the frames"
     if not interrupted:
         with StopFlag() as stop:
             interrupted = not system.finish(stop)
