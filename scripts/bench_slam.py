@@ -33,6 +33,7 @@ from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
 from neuv_slam.metrics.timing import cpu_model
 from neuv_slam.runs.runner import run_slam
+from neuv_slam.runs.workers import clone_tensors
 from neuv_slam.slam.system import SlamSystem
 
 TILE_M = 1000.0  # metres between copies of the map (--sync)
@@ -86,7 +87,7 @@ def sync_bench(args) -> None:
             t0 = time.perf_counter()
             snap = {k: v for k, v in mapper.nmap.state_dict().items()}
             other = SlamSystem(cfg, cfg.device)
-            other.nmap.load_state_dict(_clone(snap))
+            other.nmap.load_state_dict(clone_tensors(snap))
             full_ms.append((time.perf_counter() - t0) * 1000)
         rows.append(
             {
@@ -115,14 +116,6 @@ def _nbytes(x) -> int:
     if isinstance(x, dict):
         return sum(_nbytes(v) for v in x.values())
     return 0
-
-
-def _clone(x):
-    if isinstance(x, torch.Tensor):
-        return x.detach().clone()
-    if isinstance(x, dict):
-        return {k: _clone(v) for k, v in x.items()}
-    return x
 
 
 def main() -> None:

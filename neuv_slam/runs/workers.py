@@ -23,7 +23,16 @@ from neuv_slam.datasets import make_dataset
 from neuv_slam.runs.folder import load_checkpoint
 from neuv_slam.slam.system import SlamSystem
 
-__all__ = ["FAIL_ENV", "FAIL_KIND_ENV", "POLL_S", "Link", "child_main", "map_loop", "track_loop"]
+__all__ = [
+    "FAIL_ENV",
+    "FAIL_KIND_ENV",
+    "POLL_S",
+    "Link",
+    "child_main",
+    "clone_tensors",
+    "map_loop",
+    "track_loop",
+]
 
 FAIL_ENV = {"mapper": "NEUV_SLAM_FAIL_MAPPER_AT", "tracker": "NEUV_SLAM_FAIL_TRACKER_AT"}
 FAIL_KIND_ENV = "NEUV_SLAM_FAIL_KIND"
@@ -174,11 +183,12 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
 # -- mapper --------------------------------------------------------------------------------------
 
 
-def _clone(x):
+def clone_tensors(x):
+    """x with every tensor in it (nested dicts) detached and copied."""
     if isinstance(x, torch.Tensor):
         return x.detach().clone()
     if isinstance(x, dict):
-        return {k: _clone(v) for k, v in x.items()}
+        return {k: clone_tensors(v) for k, v in x.items()}
     return x
 
 
@@ -191,8 +201,8 @@ class _Publisher:
         self.version = 0
         nmap = system.nmap
         upto = system.frames_done - 1
-        first = {"version": 0, "upto": upto, "nmap": _clone(nmap.state_dict())}
-        last, prev = system.last_pose.cpu(), _clone(system.prev_pose)
+        first = {"version": 0, "upto": upto, "nmap": clone_tensors(nmap.state_dict())}
+        last, prev = system.last_pose.cpu(), clone_tensors(system.prev_pose)
         link.maps.put({**first, "start": system.frames_done, "last": last, "prev": prev})
         self.since = nmap.hmv.counts()
         system.mapper.record_changes()
