@@ -72,6 +72,10 @@ def test_preset_then_overrides_on_top(tmp_path):
 def test_shipped_fast_preset():
     cfg = load_config(CONFIGS / "demo.yaml", preset="fast")
     assert (cfg.tracking.iters, cfg.mapping.iters, cfg.mapping.every) == (10, 5, 2)
+    assert (
+        cfg.mapping.refine_poses is False
+        and load_config(CONFIGS / "demo.yaml").mapping.refine_poses
+    )
 
 
 def test_unknown_preset_lists_available(tmp_path):
