@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import importlib.util
 import re
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from neuv_slam.config_schema import Config
 from neuv_slam.typed_yaml import ConfigError
-
-if TYPE_CHECKING:
-    from neuv_slam.config import Config
 
 __all__ = ["validate"]
 

@@ -13,7 +13,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "neuv_slam"
 
 # Lowest first; a module may import from its own floor or the ones below it.
 FLOORS = [
-    {"typed_yaml", "config", "config_checks", "geometry"},
+    {"typed_yaml", "config", "config_schema", "config_checks", "geometry"},
     {"datasets"},
     {"map"},
     {"field"},
