@@ -19,6 +19,7 @@ from tqdm import tqdm
 from neuv_slam.config import ConfigError, load_config
 from neuv_slam.datasets import DatasetError, make_dataset
 from neuv_slam.datasets.folder_write import write_folder
+from neuv_slam.run import add_config_options
 
 __all__ = ["build_parser", "main"]
 
@@ -32,15 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("config", help="YAML config naming the source (data.dataset, data.root)")
     parser.add_argument("out", help="folder to write (new or empty)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value (repeatable), e.g. --set data.max_frames=100",
-    )
-    parser.add_argument("--preset", metavar="NAME", help="merge configs/presets/NAME.yaml first")
+    add_config_options(parser)
     return parser
 
 

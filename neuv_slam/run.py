@@ -32,11 +32,30 @@ from neuv_slam.runs.folder import (
 )
 from neuv_slam.runs.runner import run_slam
 
-__all__ = ["build_parser", "main", "run_slam"]
+__all__ = ["add_config_options", "build_parser", "main", "run_slam"]
 
 CONFIG_FILE = "config.yaml"
 # Median depth of frame 0 outside this range (metres) means the depth scale is wrong, not the scene.
 PLAUSIBLE_DEPTH = (0.3, 20.0)
+
+
+def add_config_options(parser: argparse.ArgumentParser) -> None:
+    """--set KEY=VALUE (repeatable, into `overrides`) and --preset NAME, as load_config takes them."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, dotted key, typed by the schema (repeatable), "
+        "e.g. --set mapping.iters=20 --set data.root=PATH --set device=cuda",
+    )
+    parser.add_argument(
+        "--preset",
+        metavar="NAME",
+        help="merge configs/presets/NAME.yaml over the config before the --set overrides "
+        "(e.g. fast)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,21 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="run folder (default: output.dir, else outputs/<name>/<YYYYmmdd-HHMMSS>/); "
         "must not already hold a run",
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value, dotted key, typed by the schema (repeatable), "
-        "e.g. --set mapping.iters=20 --set data.root=PATH --set device=cuda",
-    )
-    parser.add_argument(
-        "--preset",
-        metavar="NAME",
-        help="merge configs/presets/NAME.yaml over the config before the --set overrides "
-        "(e.g. fast)",
-    )
+    add_config_options(parser)
     parser.add_argument(
         "--viewer",
         action="store_true",
