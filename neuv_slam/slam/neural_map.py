@@ -197,16 +197,20 @@ class NeuralMap:
         outlier_factor > 0 drops rays whose depth residual exceeds that many times the median
         residual of the batch (occlusions, moving objects and depth noise would otherwise dominate).
         color_norm: the colour term, "l1" (tracking) or "mse" (mapping.color_loss).
-        Returns the scalar loss, its parts and the render. Rays that hit no voxel do not contribute.
+        Returns the scalar loss, its parts (with outlier_factor > 0 also "depth_resid_median", the
+        median |rendered - observed| ray depth of the rays that hit the map) and the render. Rays
+        that hit no voxel do not contribute.
         """
         far, near = self.train_far(rays.t_gt), self.train_near(rays.t_gt)
         rr = self.render(rays.rays_o, rays.rays_d, far, jitter, near)
         k = rr.kept
         t_gt = rays.t_gt[k]
         mask = torch.ones_like(t_gt, dtype=torch.bool)
+        resid_median = None
         if outlier_factor > 0 and k.numel() > 0:
             resid = (rr.out.depth.detach() - t_gt).abs()
-            mask = resid <= outlier_factor * resid.median().clamp_min(OUTLIER_FLOOR_M)
+            resid_median = resid.median()
+            mask = resid <= outlier_factor * resid_median.clamp_min(OUTLIER_FLOOR_M)
         loss, parts = total_loss(
             rr.out,
             rr.sdf,
@@ -218,6 +222,8 @@ class NeuralMap:
             LossWeights(**dataclasses.asdict(loss_cfg), color_norm=color_norm),
             mask=mask,
         )
+        if resid_median is not None:
+            parts["depth_resid_median"] = resid_median  # metres along the ray, before the mask
         return loss, parts, rr
 
     @torch.no_grad()

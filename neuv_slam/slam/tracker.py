@@ -69,7 +69,7 @@ class Tracker:
             [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}],
             betas=(cfg.beta1, 0.999),
         )
-        best_loss, best, hits, resid = float("inf"), inits[0].clone(), 0.0, 0.0
+        best_loss, best, hits, resid = float("inf"), inits[0].clone(), 0.0, None
         iter_ms: list[float] = []
         it = 0
         # One pixel set for all iterations: the losses of different iterations are then comparable,
@@ -90,14 +90,18 @@ class Tracker:
                 xi = torch.cat([rho, phi])
                 c2w = retract_pose(c2w0, xi, pivot)
                 rays = make_rays(frame, u, v, c2w)
-                loss, _, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
+                loss, parts, rr = nmap.ray_loss(
+                    rays, self.loss_cfg, outlier_factor=cfg.outlier_factor
+                )
                 if rr.kept.numel() == 0:  # e.g. a covered lens: nothing to track against
                     return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
                 value = float(loss.detach())
                 if value < best_loss:
                     best_loss, best = value, c2w.detach().clone()
                     hits = rr.kept.numel() / cfg.rays
-                    resid = float((rr.out.depth.detach() - rays.t_gt[rr.kept]).abs().median())
+                    resid = parts.get("depth_resid_median")
+                    if resid is None:  # tracking.outlier_factor 0: not computed by ray_loss
+                        resid = (rr.out.depth.detach() - rays.t_gt[rr.kept]).abs().median()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -106,6 +110,7 @@ class Tracker:
                     break
         if not torch.isfinite(best).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
+        resid = 0.0 if resid is None else float(resid)
         return TrackResult(best, best_loss, it, iter_ms, hits=hits, resid=resid, start=c2w0)
 
     def _best_start(
