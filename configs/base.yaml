@@ -45,12 +45,14 @@ loss:
   depth_noise_power: 0.0   # 2 = weight rays by 1 / depth^2 (structured-light noise), see configs/tum
 
 tracking:
+  method: paper          # Adam on the pose, as in the paper
   iters: 30
   rays: 1024
   lr: 0.01
   lr_rot: 0.01
   lr_final: 0.1
   beta1: 0.5
+  damping: 0.01
   border: 20
   motion: zero           # previous pose as initial guess, as in the paper
   outlier_factor: 10.0

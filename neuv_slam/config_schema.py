@@ -130,12 +130,16 @@ class LossConfig:
 
 @dataclass
 class TrackingConfig:
+    # paper: Adam on the pose twist, as the paper (lr, lr_rot, lr_final, beta1 below);
+    # gauss_newton: Levenberg-Marquardt steps on the per-ray losses (slam.gauss_newton; damping)
+    method: Literal["paper", "gauss_newton"] = "paper"
     iters: int = 30  # optimisation iterations per frame
     rays: int = 1024  # rays sampled per iteration
     lr: float = 0.01  # Adam learning rate of the pose's translation update (metres)
     lr_rot: float = 0.01  # Adam learning rate of the pose's rotation update (radians)
     lr_final: float = 0.1  # the rate decays exponentially to lr x lr_final at the last iteration
     beta1: float = 0.5  # Adam's momentum (0.9 overshoots within 10-30 iterations)
+    damping: float = 1e-2  # gauss_newton: Marquardt's initial lambda (x diag of J^T J)
     border: int = 20  # pixels ignored at each image border when sampling rays
     motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model
     outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored

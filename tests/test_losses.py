@@ -12,6 +12,7 @@ from neuv_slam.render.losses import (
     depth_l1,
     depth_noise_weights,
     free_space_loss,
+    ray_losses,
     sdf_loss,
     total_loss,
 )
@@ -182,3 +183,35 @@ def test_total_loss_colour_norm():
     torch.testing.assert_close(color.grad, expect)
     with pytest.raises(ValueError, match="color_norm"):
         total_loss(render, sdf, t, valid, color_gt, depth_gt, ST, LossWeights(color_norm="l3"))
+
+
+@pytest.mark.parametrize("color_norm", ["l1", "mse"])
+@pytest.mark.parametrize("power", [0.0, 2.0])
+def test_ray_losses_are_each_rays_share_of_total_loss(color_norm, power):
+    """Random rays, some masked, some with nothing rendered or no observed depth: the shares sum to
+    total_loss and the gradient of share r reaches ray r's inputs only."""
+    gen = torch.Generator().manual_seed(0)
+    r, s = 7, 5
+    t = torch.sort(torch.rand(r, s, generator=gen, dtype=F64) * 3, dim=1).values
+    sdf = (torch.rand(r, s, generator=gen, dtype=F64) - 0.5) * 0.4
+    sdf.requires_grad_(True)
+    valid = torch.rand(r, s, generator=gen) > 0.2
+    depth_gt = torch.rand(r, generator=gen, dtype=F64) * 3
+    depth_gt[2] = 0.0
+    color = torch.rand(r, 3, generator=gen, dtype=F64, requires_grad=True)
+    depth = torch.rand(r, generator=gen, dtype=F64) * 3
+    depth.requires_grad_(True)
+    ok = torch.tensor([True, True, True, False, True, True, True])
+    render = RenderOut(depth, color, torch.zeros(r, s, dtype=F64), torch.ones(r, dtype=F64), ok)
+    color_gt = torch.rand(r, 3, generator=gen, dtype=F64)
+    mask = torch.tensor([True, True, True, True, False, True, True])
+    w = LossWeights(depth_noise_power=power, color_norm=color_norm)
+    args = (render, sdf, t, valid, color_gt, depth_gt, ST, w)
+    loss, _ = total_loss(*args, mask=mask)
+    shares = ray_losses(*args, mask=mask)
+    assert shares.shape == (r,) and float(shares[4]) == 0.0
+    torch.testing.assert_close(shares.sum(), loss, rtol=1e-12, atol=0)
+    (grad_sdf, grad_color, grad_depth) = torch.autograd.grad(shares[1], [sdf, color, depth])
+    others = torch.arange(r) != 1
+    assert bool((grad_sdf[others] == 0).all()) and bool((grad_color[others] == 0).all())
+    assert bool((grad_depth[others] == 0).all()) and float(grad_sdf[1].abs().sum()) > 0

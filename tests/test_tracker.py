@@ -68,6 +68,31 @@ def test_perturbed_pose_converges(fitted, sign):
     assert math.degrees(float(dr)) < 0.3
 
 
+def random_offset(gen: torch.Generator, metres: float, degrees: float) -> torch.Tensor:
+    """(4, 4) camera-frame offset of the given size along a random direction and axis."""
+    t = torch.randn(3, generator=gen)
+    axis = torch.randn(3, generator=gen)
+    delta = torch.eye(4)
+    delta[:3, :3] = so3_exp(math.radians(degrees) * axis / axis.norm())
+    delta[:3, 3] = metres * t / t.norm()
+    return delta
+
+
+@pytest.mark.slow
+def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted):
+    """Levenberg-Marquardt from 2 cm / 2 degrees in six random directions: within 5 mm and 0.3
+    degrees in 15 iterations, where the paper's Adam at its defaults (30 iterations) converges from
+    2 of 12 such starts (docs/results.md, "Gauss-Newton tracking")."""
+    system, frame = fitted
+    cfg = dataclasses.replace(system.cfg.tracking, method="gauss_newton", iters=15)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(6):
+        start = frame.c2w_gt @ random_offset(gen, 0.02, 2.0)
+        res = Tracker(cfg, system.cfg.loss, seed=0).track(system.nmap, frame, start)
+        dt, dr = pose_distance(res.c2w.double(), frame.c2w_gt.double())
+        assert float(dt) < 0.005 and math.degrees(float(dr)) < 0.3, (float(dt), float(dr))
+
+
 def _loss_at(system, frame, c2w, u, v) -> float:
     loss, _, _ = system.nmap.ray_loss(
         make_rays(frame, u, v, c2w),
@@ -77,11 +102,12 @@ def _loss_at(system, frame, c2w, u, v) -> float:
     return float(loss.detach())
 
 
-def test_result_is_lowest_loss_pose_and_map_stays_frozen(fitted):
+@pytest.mark.parametrize("method", ["paper", "gauss_newton"])
+def test_result_is_lowest_loss_pose_and_map_stays_frozen(fitted, method):
     """The returned loss is the loss of the returned pose on the frame's ray set, it is no worse
     than the start's, and tracking leaves the map's parameters untouched and trainable."""
     system, frame = fitted
-    cfg = system.cfg.tracking
+    cfg = dataclasses.replace(system.cfg.tracking, method=method, early_stop=0.0)
     tracker = Tracker(dataclasses.replace(cfg, iters=8), system.cfg.loss, seed=5)
     before = {k: v.clone() for k, v in system.nmap.field.state_dict().items()}
     gen_state = tracker.gen.get_state()

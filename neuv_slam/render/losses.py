@@ -34,6 +34,7 @@ __all__ = [
     "depth_l1",
     "depth_noise_weights",
     "free_space_loss",
+    "ray_losses",
     "sdf_loss",
     "total_loss",
 ]
@@ -234,3 +235,46 @@ def total_loss(
         + weights.free_space * parts["free_space"]
     )
     return loss, {name: x.detach() for name, x in parts.items()}
+
+
+def ray_losses(
+    render: RenderOut,
+    sdf: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    color_gt: torch.Tensor,
+    depth_gt: torch.Tensor,
+    truncation: float,
+    weights: LossWeights,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Each ray's share of ``total_loss`` (same arguments): (R,) whose sum is its loss.
+
+    Every term of total_loss is a sum over rays once its normalising counts are fixed, and ray r's
+    share depends on ray r alone; Gauss-Newton tracking (slam.gauss_newton) needs the shares one by
+    one. Returns (R,) (0 for masked rays).
+    """
+    m = _ray_mask(mask, sdf.shape[0], sdf.device)
+    shown = m & render.ok
+    w = torch.ones_like(depth_gt)
+    if weights.depth_noise_power > 0:
+        w = depth_noise_weights(depth_gt, weights.depth_noise_power, m)
+    diff = render.color - color_gt
+    per_ray = diff.abs() if weights.color_norm == "l1" else diff.square()
+    rgb = torch.where(shown, per_ray.sum(dim=1), 0.0) / (3 * shown.sum().clamp_min(1))
+    has_depth = shown & (depth_gt > 0)
+    residual = (render.depth - depth_gt).abs() * w
+    depth = torch.where(has_depth, residual, 0.0) / has_depth.sum().clamp_min(1)
+    rays = m & (depth_gt > 0)
+    target = depth_gt[:, None] - t
+    band = valid & rays[:, None] & (target.abs() < truncation)
+    sq = torch.where(band, (sdf - target) ** 2, 0.0).sum(dim=1) / band.sum(dim=1).clamp_min(1)
+    sdf_term = sq * w / rays.sum().clamp_min(1)
+    front = valid & rays[:, None] & (t < depth_gt[:, None] - truncation)
+    free = torch.where(front, (sdf - truncation) ** 2, 0.0).sum(dim=1) / front.sum().clamp_min(1)
+    return (
+        weights.rgb * rgb
+        + weights.depth * depth
+        + weights.sdf * sdf_term
+        + weights.free_space * free
+    )

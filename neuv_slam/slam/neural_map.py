@@ -16,7 +16,7 @@ from neuv_slam.field.vdf import VoxelField, sdf_from_depth
 from neuv_slam.geometry import pixel_rays
 from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
-from neuv_slam.render.losses import LossWeights, total_loss
+from neuv_slam.render.losses import LossWeights, ray_losses, total_loss
 from neuv_slam.render.sampling import RaySamples, sample_rays
 from neuv_slam.render.volume import RenderOut, render_samples
 from neuv_slam.slam.rays import FrameData, RayBatch
@@ -191,6 +191,7 @@ class NeuralMap:
         jitter: torch.Generator | None = None,
         outlier_factor: float = 0.0,
         color_norm: str = "l1",
+        per_ray: bool = False,
     ) -> tuple[torch.Tensor, dict, RayRender]:
         """The rendering loss of a ray batch (all rays must have valid observed depth).
 
@@ -198,8 +199,9 @@ class NeuralMap:
         residual of the batch (occlusions, moving objects and depth noise would otherwise dominate).
         color_norm: the colour term, "l1" (tracking) or "mse" (mapping.color_loss).
         Returns the scalar loss, its parts (with outlier_factor > 0 also "depth_resid_median", the
-        median |rendered - observed| ray depth of the rays that hit the map) and the render. Rays
-        that hit no voxel do not contribute.
+        median |rendered - observed| ray depth of the rays that hit the map; with per_ray also
+        "per_ray", each kept ray's share of the loss (render.losses.ray_losses), (R',) detached)
+        and the render. Rays that hit no voxel do not contribute.
         """
         far, near = self.train_far(rays.t_gt), self.train_near(rays.t_gt)
         rr = self.render(rays.rays_o, rays.rays_d, far, jitter, near)
@@ -211,7 +213,7 @@ class NeuralMap:
             resid = (rr.out.depth.detach() - t_gt).abs()
             resid_median = resid.median()
             mask = resid <= outlier_factor * resid_median.clamp_min(OUTLIER_FLOOR_M)
-        loss, parts = total_loss(
+        args = (
             rr.out,
             rr.sdf,
             rr.samples.t,
@@ -220,8 +222,11 @@ class NeuralMap:
             t_gt,
             self.render_cfg.truncation,
             LossWeights(**dataclasses.asdict(loss_cfg), color_norm=color_norm),
-            mask=mask,
         )
+        loss, parts = total_loss(*args, mask=mask)
+        if per_ray:
+            with torch.no_grad():
+                parts["per_ray"] = ray_losses(*args, mask=mask)
         if resid_median is not None:
             parts["depth_resid_median"] = resid_median  # metres along the ray, before the mask
         return loss, parts, rr

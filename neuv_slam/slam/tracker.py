@@ -9,8 +9,9 @@ import torch
 
 from neuv_slam.config import LossConfig, TrackingConfig
 from neuv_slam.geometry import invert_pose, retract_pose
+from neuv_slam.slam.gauss_newton import lm_step, pose_generators, ray_pose_gradients
 from neuv_slam.slam.neural_map import NeuralMap
-from neuv_slam.slam.rays import FrameData, make_rays, sample_pixels
+from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
 __all__ = ["TrackResult", "Tracker", "predict_pose"]
 
@@ -28,6 +29,30 @@ class TrackResult:
     resid: float = 0.0  # median |rendered - observed| ray depth there, metres
     start: torch.Tensor | None = None  # (4, 4) the pose the optimisation started from
     retries: int = 0  # optimisations rerun from other starts (slam.guard)
+
+
+class _Best:
+    """The lowest-loss pose seen while tracking, with what the guard needs to judge it."""
+
+    def __init__(self, c2w: torch.Tensor) -> None:
+        self.c2w, self.loss, self.hits, self.resid = c2w, float("inf"), 0.0, None
+
+    def offer(self, loss: float, c2w, rays: RayBatch, parts: dict, rr, n_rays: int) -> bool:
+        """Keep pose c2w (4, 4) if its loss is the lowest yet; returns whether it was kept."""
+        if not loss < self.loss:
+            return False
+        self.loss, self.c2w = loss, c2w.detach().clone()
+        self.hits = rr.kept.numel() / n_rays
+        self.resid = parts.get("depth_resid_median")
+        if self.resid is None:  # tracking.outlier_factor 0: not computed by ray_loss
+            self.resid = (rr.out.depth.detach() - rays.t_gt[rr.kept]).abs().median()
+        return True
+
+    def result(self, iters: int, iter_ms: list[float], start: torch.Tensor) -> TrackResult:
+        resid = 0.0 if self.resid is None else float(self.resid)
+        return TrackResult(
+            self.c2w, self.loss, iters, iter_ms, hits=self.hits, resid=resid, start=start
+        )
 
 
 def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) -> torch.Tensor:
@@ -60,6 +85,30 @@ class Tracker:
         starts from the candidate with the lowest loss on the frame's rays."""
         cfg = self.cfg
         inits = c2w_init.detach().to(nmap.device, torch.float32).reshape(-1, 4, 4)
+        # One pixel set for all iterations: the losses of different iterations are then comparable,
+        # so "lowest loss" picks the best pose rather than the luckiest draw of rays.
+        u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
+        with nmap.field.frozen():
+            c2w0 = inits[0] if len(inits) == 1 else self._best_start(nmap, frame, u, v, inits)
+            # Rotate about the frame's median-depth point (see geometry.retract_pose).
+            pivot = float(frame.depth[frame.valid].median())
+            solve = self._adam if cfg.method == "paper" else self._gauss_newton
+            res = solve(nmap, frame, u, v, c2w0, pivot)
+        if not torch.isfinite(res.c2w).all():
+            raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
+        return res
+
+    def _adam(
+        self,
+        nmap: NeuralMap,
+        frame: FrameData,
+        u: torch.Tensor,
+        v: torch.Tensor,
+        c2w0: torch.Tensor,
+        pivot: float,
+    ) -> TrackResult:
+        """The paper's tracker: Adam on the twist from c2w0 (4, 4), the lowest-loss pose kept."""
+        cfg = self.cfg
         # Translation (metres) and rotation (radians) get their own rates: Adam's first steps are
         # ~lr in every coordinate, and a rotation step moves a point by lr x its distance from the
         # pivot.
@@ -69,49 +118,76 @@ class Tracker:
             [{"params": [rho], "lr": cfg.lr}, {"params": [phi], "lr": cfg.lr_rot}],
             betas=(cfg.beta1, 0.999),
         )
-        best_loss, best, hits, resid = float("inf"), inits[0].clone(), 0.0, None
+        best = _Best(c2w0.clone())
         iter_ms: list[float] = []
         it = 0
-        # One pixel set for all iterations: the losses of different iterations are then comparable,
-        # so "lowest loss" picks the best pose rather than the luckiest draw of rays.
-        u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
-        with nmap.field.frozen():
-            c2w0 = inits[0] if len(inits) == 1 else self._best_start(nmap, frame, u, v, inits)
-            best = c2w0.clone()
-            # Rotate about the frame's median-depth point (see geometry.retract_pose).
-            pivot = float(frame.depth[frame.valid].median())
-            for it in range(1, cfg.iters + 1):
-                t0 = time.perf_counter()
-                # Exponential decay to lr_final x lr: Adam's steps are ~lr in size whatever the
-                # gradient, so a constant rate leaves the pose jittering at that scale.
-                decay = cfg.lr_final ** ((it - 1) / max(cfg.iters - 1, 1))
-                for group, lr in zip(opt.param_groups, (cfg.lr, cfg.lr_rot), strict=True):
-                    group["lr"] = lr * decay
-                xi = torch.cat([rho, phi])
-                c2w = retract_pose(c2w0, xi, pivot)
-                rays = make_rays(frame, u, v, c2w)
-                loss, parts, rr = nmap.ray_loss(
-                    rays, self.loss_cfg, outlier_factor=cfg.outlier_factor
+        for it in range(1, cfg.iters + 1):
+            t0 = time.perf_counter()
+            # Exponential decay to lr_final x lr: Adam's steps are ~lr in size whatever the
+            # gradient, so a constant rate leaves the pose jittering at that scale.
+            decay = cfg.lr_final ** ((it - 1) / max(cfg.iters - 1, 1))
+            for group, lr in zip(opt.param_groups, (cfg.lr, cfg.lr_rot), strict=True):
+                group["lr"] = lr * decay
+            xi = torch.cat([rho, phi])
+            c2w = retract_pose(c2w0, xi, pivot)
+            rays = make_rays(frame, u, v, c2w)
+            loss, parts, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
+            if rr.kept.numel() == 0:  # e.g. a covered lens: nothing to track against
+                return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
+            best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            iter_ms.append((time.perf_counter() - t0) * 1000)
+            if (torch.cat([rho, phi]).detach() - xi.detach()).abs().max() < cfg.early_stop:
+                break
+        return best.result(it, iter_ms, c2w0)
+
+    def _gauss_newton(
+        self,
+        nmap: NeuralMap,
+        frame: FrameData,
+        u: torch.Tensor,
+        v: torch.Tensor,
+        c2w0: torch.Tensor,
+        pivot: float,
+    ) -> TrackResult:
+        """Levenberg-Marquardt from c2w0 (4, 4) (slam.gauss_newton): a step that raises the loss
+        is undone and retried with more damping, one that lowers it relaxes the damping."""
+        cfg = self.cfg
+        best = _Best(c2w0.clone())
+        damping, step, c2w = cfg.damping, None, c2w0
+        iter_ms: list[float] = []
+        it = 0
+        for it in range(1, cfg.iters + 1):
+            t0 = time.perf_counter()
+            rays = make_rays(frame, u, v, c2w)
+            rays.rays_o = rays.rays_o.detach().clone().requires_grad_(True)
+            rays.rays_d = rays.rays_d.detach().requires_grad_(True)
+            loss, parts, rr = nmap.ray_loss(
+                rays, self.loss_cfg, outlier_factor=cfg.outlier_factor, per_ray=True
+            )
+            if rr.kept.numel() == 0:
+                return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
+            if best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays):
+                grad_o, grad_d = torch.autograd.grad(loss, [rays.rays_o, rays.rays_d])
+                k = rr.kept
+                dirs_cam = rays.rays_d.detach()[k] @ c2w[:3, :3]
+                grads = ray_pose_gradients(
+                    grad_o[k], grad_d[k], dirs_cam, pose_generators(c2w, pivot)
                 )
-                if rr.kept.numel() == 0:  # e.g. a covered lens: nothing to track against
-                    return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
-                value = float(loss.detach())
-                if value < best_loss:
-                    best_loss, best = value, c2w.detach().clone()
-                    hits = rr.kept.numel() / cfg.rays
-                    resid = parts.get("depth_resid_median")
-                    if resid is None:  # tracking.outlier_factor 0: not computed by ray_loss
-                        resid = (rr.out.depth.detach() - rays.t_gt[rr.kept]).abs().median()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                iter_ms.append((time.perf_counter() - t0) * 1000)
-                if (torch.cat([rho, phi]).detach() - xi.detach()).abs().max() < cfg.early_stop:
-                    break
-        if not torch.isfinite(best).all():
-            raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
-        resid = 0.0 if resid is None else float(resid)
-        return TrackResult(best, best_loss, it, iter_ms, hits=hits, resid=resid, start=c2w0)
+                step = (grads, parts["per_ray"])
+                damping = max(damping / 3.0, 1e-7) if it > 1 else damping
+            elif step is None:  # a non-finite loss at the start: nothing to step from
+                break
+            else:
+                damping *= 4.0
+            delta = lm_step(*step, damping)
+            c2w = retract_pose(best.c2w, delta, pivot)
+            iter_ms.append((time.perf_counter() - t0) * 1000)
+            if delta.abs().max() < cfg.early_stop:
+                break
+        return best.result(it, iter_ms, c2w0)
 
     def _best_start(
         self,
