@@ -45,7 +45,7 @@ loss:
   depth_noise_power: 0.0   # 2 = weight rays by 1 / depth^2 (structured-light noise), see configs/tum
 
 tracking:
-  method: paper          # Adam on the pose, as in the paper
+  method: gauss_newton   # paper: Adam on the pose from the last pose, as in the paper
   iters: 30
   rays: 1024
   lr: 0.01
@@ -54,7 +54,7 @@ tracking:
   beta1: 0.5
   damping: 0.01
   border: 20
-  motion: zero           # previous pose as initial guess, as in the paper
+  motion: auto           # gauss_newton: odometry and the last pose; paper: the last pose
   outlier_factor: 10.0
   early_stop: 1.0e-5
 

@@ -132,7 +132,7 @@ class LossConfig:
 class TrackingConfig:
     # paper: Adam on the pose twist, as the paper (lr, lr_rot, lr_final, beta1 below);
     # gauss_newton: Levenberg-Marquardt steps on the per-ray losses (slam.gauss_newton; damping)
-    method: Literal["paper", "gauss_newton"] = "paper"
+    method: Literal["paper", "gauss_newton"] = "gauss_newton"
     iters: int = 30  # optimisation iterations per frame
     rays: int = 1024  # rays sampled per iteration
     lr: float = 0.01  # Adam learning rate of the pose's translation update (metres)
@@ -141,7 +141,11 @@ class TrackingConfig:
     beta1: float = 0.5  # Adam's momentum (0.9 overshoots within 10-30 iterations)
     damping: float = 1e-2  # gauss_newton: Marquardt's initial lambda (x diag of J^T J)
     border: int = 20  # pixels ignored at each image border when sampling rays
-    motion: Literal["zero", "constant_velocity"] = "zero"  # initial pose guess model
+    # Initial pose guesses: zero, the last pose (the paper); constant_velocity, the last motion
+    # repeated, then the last pose; odometry, the last tracked frame's pose moved by depth-to-depth
+    # ICP (slam.odometry), then the last pose; auto, the method's own: zero for paper, odometry for
+    # gauss_newton. The tracker starts from the guess that fits the frame best.
+    motion: Literal["auto", "zero", "constant_velocity", "odometry"] = "auto"
     outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored
     # stop when an iteration moves the pose by less than this in every se(3) coordinate
     # (metres of translation, radians of rotation)

@@ -133,7 +133,7 @@ def test_the_two_process_split_runs_the_same_algorithm(cache):
         whole.process(ds[i])
     mapper, tracker = SlamSystem(cfg, "cpu"), SlamSystem(cfg, "cpu")
     mapper.process(ds[0])
-    tracker.start_from(mapper.last_pose, mapper.prev_pose)
+    tracker.start_from(mapper.motion_state())
     for i in range(1, 4):
         tracker.nmap.load_state_dict(mapper.nmap.state_dict())
         fd = tracker.to_device(ds[i])

@@ -17,11 +17,12 @@ import pytest
 import slam_fixtures as sf
 import torch
 
+from neuv_slam.config_schema import TrackingConfig
 from neuv_slam.datasets import make_dataset
 from neuv_slam.geometry import pose_distance, se3_exp, so3_exp
 from neuv_slam.slam.rays import make_rays, sample_pixels
 from neuv_slam.slam.system import SlamSystem
-from neuv_slam.slam.tracker import Tracker, predict_pose
+from neuv_slam.slam.tracker import Tracker, motion_model, predict_pose
 
 MAPPED = (2, 4)
 TRACKED = 3
@@ -166,3 +167,10 @@ def test_tracking_starts_from_the_best_candidate(fitted):
     for candidates in (torch.stack([far, good]), torch.stack([good, far])):
         res = Tracker(cfg, system.cfg.loss, seed=3).track(system.nmap, frame, candidates)
         assert torch.equal(res.c2w, alone.c2w) and res.loss == alone.loss
+
+
+def test_motion_model_auto_is_the_methods_own():
+    assert motion_model(TrackingConfig()) == "odometry"  # the default: gauss_newton
+    assert motion_model(TrackingConfig(method="paper")) == "zero"  # the paper's tracker
+    assert motion_model(TrackingConfig(method="paper", motion="odometry")) == "odometry"
+    assert motion_model(TrackingConfig(motion="constant_velocity")) == "constant_velocity"

@@ -151,7 +151,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
     view = _MapView(system, link)
     view.wait_for(0)
     start = view.first["start"]
-    system.start_from(view.first["last"], view.first["prev"])
+    system.start_from(view.first["motion"])
     for i, frame in enumerate(dataset.frames(cfg.data.prefetch, start), start):
         if link.stop.is_set():
             break
@@ -202,8 +202,7 @@ class _Publisher:
         nmap = system.nmap
         upto = system.frames_done - 1
         first = {"version": 0, "upto": upto, "nmap": clone_tensors(nmap.state_dict())}
-        last, prev = system.last_pose.cpu(), clone_tensors(system.prev_pose)
-        link.maps.put({**first, "start": system.frames_done, "last": last, "prev": prev})
+        link.maps.put({**first, "start": system.frames_done, "motion": system.motion_state()})
         self.since = nmap.hmv.counts()
         system.mapper.record_changes()
 

@@ -20,8 +20,9 @@ from neuv_slam.datasets.frame import Frame
 from neuv_slam.slam.guard import MAX_LOST_IN_A_ROW, TrackingGuard
 from neuv_slam.slam.mapper import Mapper
 from neuv_slam.slam.neural_map import NeuralMap
+from neuv_slam.slam.odometry import frame_to_frame
 from neuv_slam.slam.rays import FrameData, frame_to_device
-from neuv_slam.slam.tracker import Tracker, TrackResult, predict_pose
+from neuv_slam.slam.tracker import Tracker, TrackResult, motion_model, predict_pose
 from neuv_slam.slam.trajectory import Trajectory
 
 __all__ = ["MIN_VALID_DEPTH_FRACTION", "SlamSystem", "initial_pose"]
@@ -60,6 +61,9 @@ class SlamSystem:
         self.skipped: list[dict] = []
         self.guard = TrackingGuard(cfg.tracking)
         self.retries = 0
+        # (depth (H, W), c2w (4, 4)) of the last frame tracked and accepted, or anchored: the
+        # odometry's reference (tracking.motion: odometry)
+        self._reference: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def to_device(self, frame: Frame) -> FrameData:
         return frame_to_device(frame, self.device, self.cfg.map.canny_low, self.cfg.map.canny_high)
@@ -77,17 +81,28 @@ class SlamSystem:
 
     def track(self, frame: FrameData) -> TrackResult:
         """The frame's pose: the anchor (initial_pose) before any frame was booked, else tracked
-        against the map from the motion model's guess (tracking.motion). A frame without enough
+        against the map from the motion model's guesses (tracking.motion; odometry is measured
+        from the last frame tracked and accepted, `_reference`). A frame without enough
         valid depth (MIN_VALID_DEPTH_FRACTION), or whose rays all miss the map, is skipped: its
         pose is the prediction and `skipped` says why."""
         if self._last is None:
-            return TrackResult(initial_pose(frame).to(self.device), float("nan"), 0, [])
-        guess = predict_pose(self._last, self._prev, self.cfg.tracking.motion)
+            anchor = initial_pose(frame).to(self.device)
+            self._reference = (frame.depth, anchor)
+            return TrackResult(anchor, float("nan"), 0, [])
+        motion = motion_model(self.cfg.tracking)
+        guess = predict_pose(self._last, self._prev, motion)
         n_valid, n_pixels = int(frame.valid.sum()), frame.valid.numel()
         if n_valid < MIN_VALID_DEPTH_FRACTION * n_pixels:
             reason = f"valid depth at {n_valid} of {n_pixels} pixels"
             return TrackResult(guess[0], float("nan"), 0, [], reason)
-        return self._guarded(frame, guess)
+        if motion == "odometry" and self._reference is not None:
+            depth, c2w = self._reference
+            moved, _ = frame_to_frame(frame.depth, depth, frame.intrinsics)
+            guess = torch.cat([(c2w @ moved)[None], guess])
+        res = self._guarded(frame, guess)
+        if res.skipped is None:
+            self._reference = (frame.depth, res.c2w)
+        return res
 
     def _guarded(self, frame: FrameData, guess: torch.Tensor) -> TrackResult:
         """Track from the guesses (K, 4, 4); an implausible result (slam.guard) is retried from the
@@ -166,11 +181,16 @@ class SlamSystem:
         previous one. `record` does it; the tracker process calls it alone (it books nothing)."""
         self._prev, self._last = self._last, c2w.detach()
 
-    def start_from(self, last: torch.Tensor, prev: torch.Tensor | None) -> None:
-        """Set the motion model's last two poses (4, 4): the tracker process starts from the
-        mapper's state (a fresh run after frame 0, or a checkpoint)."""
-        self._last = last.detach().to(self.device)
-        self._prev = None if prev is None else prev.detach().to(self.device)
+    def motion_state(self) -> dict:
+        """What the motion model knows (the last two poses, the odometry's reference), on the CPU:
+        the tracker process starts from the mapper's (start_from)."""
+        return _to_cpu({"last": self._last, "prev": self._prev, "reference": self._reference})
+
+    def start_from(self, state: dict) -> None:
+        """Set the motion model to a motion_state(): the tracker process starts from the mapper's
+        state (a fresh run after frame 0, or a checkpoint)."""
+        state = _to_device(state, self.device)
+        self._last, self._prev, self._reference = state["last"], state["prev"], state["reference"]
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> bool:
         """After the last frame: the global refinement over all keyframes (its length:
@@ -202,6 +222,7 @@ class SlamSystem:
             "tracking_ms": list(self.tracking_ms),
             "last": self._last,
             "prev": self._prev,
+            "reference": self._reference,
             "frames_done": self.frames_done,
             "field_gen": self.nmap.field.gen.get_state(),
             "skipped": list(self.skipped),
@@ -217,8 +238,30 @@ class SlamSystem:
         self.traj = Trajectory.from_state_dict(state["traj"])
         self.tracking_ms = list(state["tracking_ms"])
         self._last, self._prev = state["last"], state["prev"]
+        self._reference = state["reference"]
         self.frames_done = state["frames_done"]
         self.nmap.field.gen.set_state(state["field_gen"])
         self.skipped = list(state["skipped"])
         self.guard.load_state_dict(state["guard"])
         self.retries = int(state["retries"])
+
+
+def _to_cpu(x):
+    """x with every tensor in it (in dicts and tuples) detached and copied to the CPU."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().clone()
+    if isinstance(x, dict):
+        return {k: _to_cpu(v) for k, v in x.items()}
+    if isinstance(x, tuple):
+        return tuple(_to_cpu(v) for v in x)
+    return x
+
+
+def _to_device(x, device: torch.device):
+    if isinstance(x, torch.Tensor):
+        return x.to(device)
+    if isinstance(x, dict):
+        return {k: _to_device(v, device) for k, v in x.items()}
+    if isinstance(x, tuple):
+        return tuple(_to_device(v, device) for v in x)
+    return x

@@ -13,7 +13,7 @@ from neuv_slam.slam.gauss_newton import lm_step, pose_generators, ray_pose_gradi
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
-__all__ = ["TrackResult", "Tracker", "predict_pose"]
+__all__ = ["TrackResult", "Tracker", "motion_model", "predict_pose"]
 
 
 @dataclass
@@ -53,6 +53,14 @@ class _Best:
         return TrackResult(
             self.c2w, self.loss, iters, iter_ms, hits=self.hits, resid=resid, start=start
         )
+
+
+def motion_model(cfg: TrackingConfig) -> str:
+    """tracking.motion with "auto" resolved: the paper's tracker starts from the last pose, Gauss-
+    Newton from frame-to-frame odometry (and the last pose)."""
+    if cfg.motion != "auto":
+        return cfg.motion
+    return "zero" if cfg.method == "paper" else "odometry"
 
 
 def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) -> torch.Tensor:
