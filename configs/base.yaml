@@ -20,6 +20,7 @@ map:
   canny_high: 60
   point_stride: 4
   initial_capacity: 4096
+  max_new_voxels: 20000   # per frame; more: the frame is not integrated (config.py)
 
 field:
   feature_dim: 16

@@ -88,6 +88,12 @@ class MapConfig:
     canny_high: float = 60  # Canny upper hysteresis threshold, 8-bit grey levels
     point_stride: int = 4  # pixel subsampling when allocating voxels from a frame
     initial_capacity: int = 4096  # initial voxel/vertex table capacity (grows by doubling)
+    # A frame that would allocate more new voxels than this is not integrated nor mapped (with a
+    # warning; 0 = no cap). A frame can allocate at most 3 voxels per sampled point whatever its
+    # pose; the fast preset's first frames allocated 2.0-3.1k and later frames at most 1.0k on
+    # the excerpts (docs/results.md). A wrong pose that passed the guard, or garbage depth, must
+    # not grow the map by a room.
+    max_new_voxels: int = 20000
 
 
 @dataclass

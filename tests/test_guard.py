@@ -12,7 +12,9 @@ import torch
 
 from neuv_slam.config import TrackingConfig
 from neuv_slam.datasets import make_dataset
-from neuv_slam.geometry import se3_exp
+from neuv_slam.datasets.synthetic.generator import make_scene
+from neuv_slam.datasets.synthetic.scene import render_view
+from neuv_slam.geometry import se3_exp, so3_exp
 from neuv_slam.metrics.trajectory import ate
 from neuv_slam.slam.guard import MAX_LOST_IN_A_ROW, TrackingGuard, pose_step
 from neuv_slam.slam.system import SlamSystem
@@ -37,31 +39,40 @@ def test_the_guard_judges_hits_steps_and_losses():
         c2w[0, 3] = moved
         return TrackResult(c2w, loss, 10, [], hits=hits, resid=resid, start=eye)
 
-    assert "hit the map" in guard.problem(result(1.0, hits=0.1))
-    assert "moved 0.60 m" in guard.problem(result(1.0, moved=0.6))
-    assert guard.problem(result(100.0)) is None  # no median yet: nothing to compare with
+    def problem(res: TrackResult) -> str | None:
+        return guard.problem(res, eye)
+
+    assert "hit the map" in problem(result(1.0, hits=0.1))
+    assert "moved 0.60 m" in problem(result(1.0, moved=0.6))
+    assert problem(result(100.0)) is None  # no median yet: nothing to compare with
     for loss in (1.0, 1.2, 0.9, 1.1, 1.0):
         guard.accept(result(loss))
-    assert guard.problem(result(7.9, resid=0.05)) is None
-    assert guard.problem(result(8.5, resid=0.02)) is None  # new space: the depth still agrees
-    assert "loss 8.5 x and depth residual 5.0 x" in guard.problem(result(8.5, resid=0.05))
+    assert problem(result(7.9, resid=0.05)) is None
+    assert problem(result(8.5, resid=0.02)) is None  # new space: the depth still agrees
+    assert "loss 8.5 x and depth residual 5.0 x" in problem(result(8.5, resid=0.05))
     for _ in range(MAX_LOST_IN_A_ROW):
         guard.reject()
-    assert guard.problem(result(100.0, resid=1.0)) is None  # moved on: take what comes
+    assert problem(result(100.0, resid=1.0)) is None  # moved on: take what comes
     guard.accept(result(1.0))
-    assert guard.problem(result(100.0, resid=1.0)) is not None
+    assert problem(result(100.0, resid=1.0)) is not None
 
 
 @pytest.mark.slow
 def test_an_unrelated_frame_is_lost_not_mapped_and_tracking_reacquires(tmp_path_factory):
-    """Frame 12 replaced by frame 24's images (the other side of the loop): it is marked lost,
-    leaves the map as it was, and the frames after it are tracked again, the run's ATE within 2x
-    of the clean run's."""
+    """Frame 12's images replaced by the view 90 degrees to its left (the scene rendered there): it
+    is marked lost, leaves the map as it was, and the frames after it are tracked again, the run's
+    ATE within 2x of the clean run's. (Frame 24's images, 12 degrees away, are no test any more:
+    odometry and Gauss-Newton track them at their true pose.)"""
     cfg = sf.slam_config(sf.scene_cache(tmp_path_factory), "mapping.final_iters=0")
     ds = make_dataset(cfg.data)
     frames = [ds[i] for i in range(len(ds))]
-    bad = dataclasses.replace(frames[24], index=12, c2w_gt=frames[12].c2w_gt)
-    bad = dataclasses.replace(bad, timestamp=frames[12].timestamp)
+    turn = np.eye(4)
+    turn[:3, :3] = so3_exp(torch.tensor([0.0, -math.pi / 2, 0.0], dtype=torch.float64)).numpy()
+    scene, _ = make_scene(cfg.data.synthetic.seed)
+    depth, rgb = render_view(scene, frames[12].c2w_gt @ turn, frames[12].intrinsics)
+    bad = dataclasses.replace(
+        frames[12], depth=depth.astype(np.float32), rgb=rgb.astype(np.float32)
+    )
     runs = {}
     for name, seq in (("clean", frames), ("bad", [*frames[:12], bad, *frames[13:]])):
         system = SlamSystem(cfg, "cpu")
@@ -80,4 +91,5 @@ def test_an_unrelated_frame_is_lost_not_mapped_and_tracking_reacquires(tmp_path_
     print(f"ATE clean {clean_ate:.2f} cm, with the lost frame {bad_ate:.2f} cm:", system.skipped)
     assert bad_ate <= 2 * clean_ate
     assert not runs["clean"][0].skipped  # and no false alarm on the clean sequence
-    np.testing.assert_array_equal(system.traj.c2w[12], system.traj.c2w[11])  # zero motion
+    # kept at the motion model's prediction (the last pose), not at the odometry's jump
+    np.testing.assert_array_equal(system.traj.c2w[12], system.traj.c2w[11])

@@ -170,6 +170,24 @@ def test_allocating_twice_adds_nothing():
     )
 
 
+def test_allocate_over_the_limit_changes_nothing_and_counts():
+    g = torch.Generator().manual_seed(7)
+    points = jittered_points(g, 400, 6).float()
+    is_edge = torch.rand(400, generator=g) < 0.4
+    free = HashMV(V)
+    created = free.allocate(points, is_edge)
+    n = created.new_sparse.numel() + created.new_dense.numel()
+    capped = HashMV(V)
+    before = capped.state_dict()
+    assert capped.allocate(points, is_edge, limit=n - 1) == n
+    after = capped.state_dict()
+    assert all(
+        torch.equal(before[k], after[k]) for k in before if isinstance(before[k], torch.Tensor)
+    )
+    at_limit = capped.allocate(points, is_edge, limit=n)  # a limit that is met allocates
+    assert all(torch.equal(a, b) for a, b in zip(at_limit, created, strict=True))
+
+
 # -- shared vertices ---------------------------------------------------------------------------------
 def test_face_adjacent_sparse_voxels_share_four_vertices():
     m = HashMV(V)

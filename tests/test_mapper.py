@@ -180,3 +180,23 @@ def test_the_refinement_length_follows_the_keyframes_pixels():
     mapper.cfg.final_visits = 0
     mapper.keyframes = mapper.keyframes[:1]
     assert mapper.refinement_steps() == 1500
+
+
+def test_a_frame_over_the_voxel_cap_is_not_integrated_nor_mapped(tmp_path_factory, caplog):
+    """map.max_new_voxels: a frame that would allocate more is left out with a warning naming it:
+    the map, the field and the keyframes stay as they were; its pose comes back unchanged."""
+    cfg = sf.slam_config(sf.scene_cache(tmp_path_factory), "map.max_new_voxels=50")
+    ds = make_dataset(cfg.data)
+    system = SlamSystem(cfg, "cpu")
+    frame = ds[0]
+    before = {k: v.clone() for k, v in system.nmap.field.state_dict().items()}
+    c2w = torch.as_tensor(frame.c2w_gt).float()
+    with caplog.at_level("WARNING", logger="neuv_slam"):
+        out = system.mapper.step(system.to_device(frame), c2w)
+    assert torch.equal(out, c2w) and not system.mapper.keyframes
+    assert system.nmap.hmv.num_sparse == system.nmap.hmv.num_dense == 0
+    for k, v in system.nmap.field.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert re.search(
+        r"frame 0 not integrated .* \d+ new voxels, more than map.max_new_voxels = 50", caplog.text
+    )

@@ -149,11 +149,15 @@ class HashMV:
         return dense >> 1, dense
 
     # -- allocation ------------------------------------------------------------------------------------
-    def allocate(self, points: torch.Tensor, is_edge: torch.Tensor) -> AllocResult:
+    def allocate(
+        self, points: torch.Tensor, is_edge: torch.Tensor, limit: int = 0
+    ) -> AllocResult | int:
         """Allocate voxels (and their corner vertices) for the points of one frame.
 
-        points: (N, 3) float world metres; is_edge: (N,) bool, the point's pixel is on a Canny edge.
-        Returns the ids created by this call (see AllocResult).
+        points: (N, 3) float world metres; is_edge: (N,) bool, the point's pixel is on a Canny edge;
+        limit > 0: allocate nothing when the batch needs more new voxels than that.
+        Returns the ids created by this call (see AllocResult), or, over the limit, the number of
+        voxels it would have created (the map unchanged).
 
         Semantics are those of this sequential loop ("first come, first served"): visit the edge points,
         then the other points, each group in input order; skip a point already covered by the ownership
@@ -197,6 +201,8 @@ class HashMV:
         new_dense = cells[cell_edge & free]
         cand = (cells >> 1)[~cell_edge & free]
         new_sparse = cand[unique_first(pack_unchecked(cand))[0]]
+        if 0 < limit < new_dense.shape[0] + new_sparse.shape[0]:
+            return new_dense.shape[0] + new_sparse.shape[0]
 
         corners = torch.cat(
             [new_dense[:, None, :] + self._corners, 2 * new_sparse[:, None, :] + 2 * self._corners]

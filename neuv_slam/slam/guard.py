@@ -36,8 +36,9 @@ class TrackingGuard:
 
     A result is implausible when its final loss exceeds `lost_loss_factor` times the median of the
     last tracked frames' and its median depth residual `lost_resid_factor` times theirs (once a
-    few were tracked), when fewer than `min_hits` of its rays hit the map, or when the optimisation
-    moved the pose further than a camera moves between two frames. Both at once: the loss alone
+    few were tracked), when fewer than `min_hits` of its rays hit the map, or when the pose is
+    further from the last frame's than a camera moves between two frames (whatever the start: an
+    odometry start may have jumped too). Both at once: the loss alone
     also rises while the camera enters space the map does not hold yet, where the depth of the
     rays that hit the map still agrees. Only accepted frames feed the medians, so a run of lost
     frames cannot raise them.
@@ -49,17 +50,17 @@ class TrackingGuard:
         self.resids: deque[float] = deque(maxlen=_WINDOW)
         self.lost_in_a_row = 0
 
-    def problem(self, res: TrackResult) -> str | None:
-        """Why `res` is implausible, or None (always None after MAX_LOST_IN_A_ROW lost frames)."""
+    def problem(self, res: TrackResult, last: torch.Tensor) -> str | None:
+        """Why `res` is implausible, or None (always None after MAX_LOST_IN_A_ROW lost frames).
+        last: (4, 4) c2w of the frame booked before, from which the camera cannot have jumped."""
         if self.lost_in_a_row >= MAX_LOST_IN_A_ROW:
             return None
         cfg = self.cfg
         if res.hits < cfg.min_hits:
             return f"{100 * res.hits:.0f} % of the rays hit the map (< {100 * cfg.min_hits:.0f} %)"
-        if res.start is not None:
-            metres, degrees = pose_step(res.start, res.c2w)
-            if metres > cfg.max_step_m or degrees > cfg.max_step_deg:
-                return f"the pose moved {metres:.2f} m / {degrees:.1f} degrees while tracking"
+        metres, degrees = pose_step(last, res.c2w)
+        if metres > cfg.max_step_m or degrees > cfg.max_step_deg:
+            return f"the pose moved {metres:.2f} m / {degrees:.1f} degrees from the last frame's"
         if cfg.lost_loss_factor > 0 and len(self.losses) >= _WARMUP:
             loss_ratio = res.loss / float(np.median(self.losses))
             resid_ratio = res.resid / max(float(np.median(self.resids)), 1e-4)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -19,6 +20,8 @@ from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
 __all__ = ["Keyframe", "Mapper", "concat_rays", "field_optimizers", "refinement_lr_scale"]
+
+log = logging.getLogger("neuv_slam")
 
 
 @dataclass
@@ -167,13 +170,23 @@ class Mapper:
             frame.intrinsics,
         )
 
-    def _integrate(self, frame: FrameData, c2w: torch.Tensor, first: bool) -> float:
+    def _integrate(self, frame: FrameData, c2w: torch.Tensor, first: bool) -> float | None:
         """Grow the map by the frame's observed points; returns the fraction of them that lay inside
-        the map before (0 for the first frame). The field grows with the vertex optimiser, which
+        the map before (0 for the first frame), or None, the map unchanged, when that needs more
+        than map.max_new_voxels new voxels. The field grows with the vertex optimiser, which
         carries its state over (field.storage)."""
         points, is_edge = self.nmap.observed_points(frame, c2w, self.map_cfg.point_stride)
         coverage = 0.0 if first else self.nmap.coverage(points)
-        res = self.nmap.allocate(points, is_edge, c2w)
+        res = self.nmap.allocate(points, is_edge, c2w, limit=self.map_cfg.max_new_voxels)
+        if isinstance(res, int):
+            log.warning(
+                "frame %d not integrated nor mapped: it would allocate %d new voxels, more than "
+                "map.max_new_voxels = %d (a wrong pose, or depth far beyond the scene?)",
+                frame.index,
+                res,
+                self.map_cfg.max_new_voxels,
+            )
+            return None
         self.nmap.field.ensure_capacity(self.nmap.hmv.num_vertices, self.optimizers[0])
         self.nmap.init_vertices(res.new_vertices, frame, c2w)
         return coverage
@@ -190,6 +203,8 @@ class Mapper:
         first = not self.keyframes
         c2w = c2w.detach().to(self.nmap.device, torch.float32)
         coverage = self._integrate(frame, c2w, first)
+        if coverage is None:
+            return c2w
         window = self._window()
         refine = self.cfg.refine_poses and not first
         xi_cur = torch.zeros(6, device=c2w.device, requires_grad=refine)

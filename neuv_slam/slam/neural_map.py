@@ -92,15 +92,16 @@ class NeuralMap:
         )
 
     def allocate(
-        self, points: torch.Tensor, is_edge: torch.Tensor, c2w: torch.Tensor
-    ) -> AllocResult:
+        self, points: torch.Tensor, is_edge: torch.Tensor, c2w: torch.Tensor, limit: int = 0
+    ) -> AllocResult | int:
         """Allocate voxels for observed points (P, 3) seen from pose c2w (4, 4), edge points first
-        (HashMV.allocate), with the truncation band around each (see `_band_points`).
+        (HashMV.allocate), with the truncation band around each (see `_band_points`); nothing,
+        and the count instead, if that needs more than `limit` > 0 new voxels.
 
         The field is not grown here: whoever owns its optimiser grows it with
         `field.ensure_capacity(hmv.num_vertices, optimizer)`, then calls `init_vertices`.
         """
-        return self.hmv.allocate(*self._band_points(points, is_edge, c2w.detach()))
+        return self.hmv.allocate(*self._band_points(points, is_edge, c2w.detach()), limit=limit)
 
     def init_vertices(
         self, new_vertices: torch.Tensor, frame: FrameData, c2w: torch.Tensor

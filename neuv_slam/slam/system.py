@@ -99,19 +99,24 @@ class SlamSystem:
             depth, c2w = self._reference
             moved, _ = frame_to_frame(frame.depth, depth, frame.intrinsics)
             guess = torch.cat([(c2w @ moved)[None], guess])
-        res = self._guarded(frame, guess)
+        res = self._guarded(
+            frame, guess, prediction=guess[-1] if motion == "odometry" else guess[0]
+        )
         if res.skipped is None:
             self._reference = (frame.depth, res.c2w)
         return res
 
-    def _guarded(self, frame: FrameData, guess: torch.Tensor) -> TrackResult:
+    def _guarded(
+        self, frame: FrameData, guess: torch.Tensor, prediction: torch.Tensor
+    ) -> TrackResult:
         """Track from the guesses (K, 4, 4); an implausible result (slam.guard) is retried from the
         other guesses, and if none gives a plausible one the frame is lost: skipped, at the
-        prediction guess[0]."""
+        prediction (4, 4): the motion model's, never the odometry's (which may have jumped with
+        the frame)."""
         res = self.tracker.track(self.nmap, frame, guess)
         if res.skipped is not None:
             return res
-        problem = self.guard.problem(res)
+        problem = self.guard.problem(res, self._last)
         iter_ms, retries = list(res.iter_ms), 0
         others = [g for g in guess if res.start is None or not torch.equal(g, res.start)]
         for other in others:
@@ -120,11 +125,11 @@ class SlamSystem:
             retries += 1
             res = self.tracker.track(self.nmap, frame, other)
             iter_ms += res.iter_ms
-            problem = res.skipped or self.guard.problem(res)
+            problem = res.skipped or self.guard.problem(res, self._last)
         if problem is not None:
             self.guard.reject()
             lost = f"lost: {problem}"
-            return TrackResult(guess[0], res.loss, res.iters, iter_ms, lost, retries=retries)
+            return TrackResult(prediction, res.loss, res.iters, iter_ms, lost, retries=retries)
         if self.guard.lost_in_a_row >= MAX_LOST_IN_A_ROW:
             log.warning(
                 "frame %d: tracking taken as it is after %d lost frames in a row",
