@@ -85,6 +85,7 @@ def _model(cfg: Config) -> None:
     check(cfg.map.voxel_size > 0, "map.voxel_size", "> 0 metres", cfg.map.voxel_size)
     check(cfg.map.point_stride >= 1, "map.point_stride", ">= 1", cfg.map.point_stride)
     check(cfg.map.initial_capacity >= 1, "map.initial_capacity", ">= 1", cfg.map.initial_capacity)
+    check(cfg.map.max_new_voxels >= 0, "map.max_new_voxels", ">= 0", cfg.map.max_new_voxels)
     check(cfg.render.step_size > 0, "render.step_size", "> 0", cfg.render.step_size)
     check(cfg.render.truncation > 0, "render.truncation", "> 0 metres", cfg.render.truncation)
     check(cfg.render.max_samples >= 1, "render.max_samples", ">= 1", cfg.render.max_samples)
@@ -117,6 +118,7 @@ def _optimisation(cfg: Config) -> None:
         check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))
     check(0 < t.lr_final <= 1, "tracking.lr_final", "in (0, 1]", t.lr_final)
     check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
+    check(t.damping >= 0, "tracking.damping", ">= 0", t.damping)
     check(
         t.lost_loss_factor >= 0, "tracking.lost_loss_factor", ">= 0 (0 = off)", t.lost_loss_factor
     )

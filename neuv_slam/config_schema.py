@@ -158,9 +158,9 @@ class TrackingConfig:
     early_stop: float = 1e-5
     # Loss of tracking (slam.guard): a frame is implausible when its final loss and its median
     # depth residual exceed these many times their running medians (0 = off), when fewer than
-    # min_hits of its rays hit the map, or when tracking moved it more than max_step_m /
-    # max_step_deg; it is retried from the other start candidates, then kept at the prediction
-    # and neither mapped nor made a keyframe.
+    # min_hits of its rays hit the map, or when it is more than max_step_m / max_step_deg from
+    # the last frame's pose; it is retried from the other start candidates, then kept at the
+    # motion model's prediction and neither mapped nor made a keyframe.
     lost_loss_factor: float = 5.0
     lost_resid_factor: float = 5.0
     min_hits: float = 0.2

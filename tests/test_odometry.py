@@ -143,4 +143,7 @@ def test_odometry_start_is_the_reference_pose_moved(scene, tmp_path_factory):
     res = system.track(frame)
     motion, _ = frame_to_frame(frame.depth, reference[0], frame.intrinsics)
     torch.testing.assert_close(res.start, reference[1] @ motion)
+    system.record(ds[3], res.c2w, res.iter_ms)
     assert torch.equal(system.motion_state()["reference"][1], res.c2w)
+    system.record(ds[4], res.c2w, [])  # booked without tracking it (a mapper process does)
+    assert system.motion_state()["reference"] is None

@@ -61,9 +61,9 @@ class SlamSystem:
         self.skipped: list[dict] = []
         self.guard = TrackingGuard(cfg.tracking)
         self.retries = 0
-        # (depth (H, W), c2w (4, 4)) of the last frame tracked and accepted, or anchored: the
-        # odometry's reference (tracking.motion: odometry)
-        self._reference: tuple[torch.Tensor, torch.Tensor] | None = None
+        # (depth (H, W), c2w (4, 4), frame index) of the last frame tracked and accepted, or
+        # anchored: the odometry's reference (tracking.motion: odometry)
+        self._reference: tuple[torch.Tensor, torch.Tensor, int] | None = None
 
     def to_device(self, frame: Frame) -> FrameData:
         return frame_to_device(frame, self.device, self.cfg.map.canny_low, self.cfg.map.canny_high)
@@ -87,7 +87,7 @@ class SlamSystem:
         pose is the prediction and `skipped` says why."""
         if self._last is None:
             anchor = initial_pose(frame).to(self.device)
-            self._reference = (frame.depth, anchor)
+            self._reference = (frame.depth, anchor, frame.index)
             return TrackResult(anchor, float("nan"), 0, [])
         motion = motion_model(self.cfg.tracking)
         guess = predict_pose(self._last, self._prev, motion)
@@ -96,14 +96,14 @@ class SlamSystem:
             reason = f"valid depth at {n_valid} of {n_pixels} pixels"
             return TrackResult(guess[0], float("nan"), 0, [], reason)
         if motion == "odometry" and self._reference is not None:
-            depth, c2w = self._reference
+            depth, c2w, _ = self._reference
             moved, _ = frame_to_frame(frame.depth, depth, frame.intrinsics)
             guess = torch.cat([(c2w @ moved)[None], guess])
         res = self._guarded(
             frame, guess, prediction=guess[-1] if motion == "odometry" else guess[0]
         )
         if res.skipped is None:
-            self._reference = (frame.depth, res.c2w)
+            self._reference = (frame.depth, res.c2w, frame.index)
         return res
 
     def _guarded(
@@ -188,8 +188,13 @@ class SlamSystem:
 
     def motion_state(self) -> dict:
         """What the motion model knows (the last two poses, the odometry's reference), on the CPU:
-        the tracker process starts from the mapper's (start_from)."""
-        return _to_cpu({"last": self._last, "prev": self._prev, "reference": self._reference})
+        the tracker process starts from the mapper's (start_from). The mapper process tracks only
+        frame 0, so its reference is kept only while it is the last frame booked; else None (the
+        next frame then starts from the last pose alone)."""
+        ref = self._reference
+        if ref is not None and (not self.traj.indices or ref[2] != self.traj.indices[-1]):
+            ref = None
+        return _to_cpu({"last": self._last, "prev": self._prev, "reference": ref})
 
     def start_from(self, state: dict) -> None:
         """Set the motion model to a motion_state(): the tracker process starts from the mapper's

@@ -10,7 +10,7 @@ import torch
 from neuv_slam.config import LossConfig, TrackingConfig
 from neuv_slam.geometry import invert_pose, retract_pose
 from neuv_slam.slam.gauss_newton import lm_step, pose_generators, ray_pose_gradients
-from neuv_slam.slam.neural_map import NeuralMap
+from neuv_slam.slam.neural_map import NeuralMap, RayRender
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 
 __all__ = ["TrackResult", "Tracker", "motion_model", "predict_pose"]
@@ -37,7 +37,15 @@ class _Best:
     def __init__(self, c2w: torch.Tensor) -> None:
         self.c2w, self.loss, self.hits, self.resid = c2w, float("inf"), 0.0, None
 
-    def offer(self, loss: float, c2w, rays: RayBatch, parts: dict, rr, n_rays: int) -> bool:
+    def offer(
+        self,
+        loss: float,
+        c2w: torch.Tensor,
+        rays: RayBatch,
+        parts: dict,
+        rr: RayRender,
+        n_rays: int,
+    ) -> bool:
         """Keep pose c2w (4, 4) if its loss is the lowest yet; returns whether it was kept."""
         if not loss < self.loss:
             return False
@@ -76,7 +84,8 @@ def predict_pose(prev: torch.Tensor, prev2: torch.Tensor | None, motion: str) ->
 
 
 class Tracker:
-    """Adam on a camera-axes se(3) update of the initial pose (geometry.retract_pose), map frozen.
+    """A camera-axes se(3) update of the initial pose (geometry.retract_pose) optimised against
+    the frozen map: Levenberg-Marquardt (tracking.method: gauss_newton) or the paper's Adam.
 
     The rays are drawn once per frame among valid-depth pixels away from the border; each iteration
     drops the rays whose depth residual exceeds outlier_factor x the median residual (occlusions,
