@@ -27,7 +27,14 @@ from neuv_slam.slam.tracker import Tracker, motion_model, predict_pose
 MAPPED = (2, 4)
 TRACKED = 3
 FIT = ["mapping.rays=1024", "mapping.iters=30", "mapping.first_iters=150"]
-TRACK = ["tracking.rays=1024", "tracking.iters=100", "tracking.lr=0.02", "tracking.lr_rot=0.02"]
+# The paper's tracker (the tests below that name no method are about it).
+TRACK = [
+    "tracking.method=paper",
+    "tracking.rays=1024",
+    "tracking.iters=100",
+    "tracking.lr=0.02",
+    "tracking.lr_rot=0.02",
+]
 
 
 @pytest.fixture(scope="module")

@@ -149,6 +149,31 @@ class HashMV:
         return dense >> 1, dense
 
     # -- allocation ------------------------------------------------------------------------------------
+    def _new_cells(
+        self, points: torch.Tensor, is_edge: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The keys of the dense (D, 3) and sparse (S, 3) voxels that `allocate` creates for these
+        points, in creation order (see there); reads the map, changes nothing."""
+        q, _ = self._scaled(points, "allocate")
+        if is_edge.shape != (q.shape[0],) or is_edge.dtype != torch.bool:
+            raise ValueError(
+                f"HashMV.allocate: is_edge must be ({q.shape[0]},) bool, got shape "
+                f"{tuple(is_edge.shape)} dtype {is_edge.dtype}"
+            )
+        is_edge = is_edge.to(self.device)
+        dense = torch.floor(q).to(torch.int64)
+        if dense.numel() and out_of_range(dense, _MAX_DENSE_KEY):
+            reach = _MAX_DENSE_KEY * self.dense_size
+            raise ValueError(f"HashMV.allocate: points beyond +-{reach:.0f} m from the origin")
+        order = torch.cat([torch.nonzero(is_edge).squeeze(1), torch.nonzero(~is_edge).squeeze(1)])
+        packed = pack_unchecked(dense[order])
+        first, _ = unique_first(packed)
+        cells = dense[order[first]]
+        cell_edge = is_edge[order[first]] & self.multires
+        free = self._index.owners(packed[first]) < 0
+        cand = (cells >> 1)[~cell_edge & free]
+        return cells[cell_edge & free], cand[unique_first(pack_unchecked(cand))[0]]
+
     def allocate(
         self, points: torch.Tensor, is_edge: torch.Tensor, limit: int = 0
     ) -> AllocResult | int:
@@ -179,31 +204,10 @@ class HashMV:
         sorts of the batch's keys, O(N log N), plus O(new); nothing grows with the map except the
         amortised doubling of the tables.
         """
-        q, _ = self._scaled(points, "allocate")
-        if is_edge.shape != (q.shape[0],) or is_edge.dtype != torch.bool:
-            raise ValueError(
-                f"HashMV.allocate: is_edge must be ({q.shape[0]},) bool, got shape "
-                f"{tuple(is_edge.shape)} dtype {is_edge.dtype}"
-            )
-        is_edge = is_edge.to(self.device)
-        dense = torch.floor(q).to(torch.int64)
-        if dense.numel() and out_of_range(dense, _MAX_DENSE_KEY):
-            limit = _MAX_DENSE_KEY * self.dense_size
-            raise ValueError(f"HashMV.allocate: points beyond +-{limit:.0f} m from the origin")
-        nv0 = self.num_vertices
-
-        order = torch.cat([torch.nonzero(is_edge).squeeze(1), torch.nonzero(~is_edge).squeeze(1)])
-        packed = pack_unchecked(dense[order])
-        first, _ = unique_first(packed)
-        cells = dense[order[first]]
-        cell_edge = is_edge[order[first]] & self.multires
-        free = self._index.owners(packed[first]) < 0
-        new_dense = cells[cell_edge & free]
-        cand = (cells >> 1)[~cell_edge & free]
-        new_sparse = cand[unique_first(pack_unchecked(cand))[0]]
+        new_dense, new_sparse = self._new_cells(points, is_edge)
         if 0 < limit < new_dense.shape[0] + new_sparse.shape[0]:
             return new_dense.shape[0] + new_sparse.shape[0]
-
+        nv0 = self.num_vertices
         corners = torch.cat(
             [new_dense[:, None, :] + self._corners, 2 * new_sparse[:, None, :] + 2 * self._corners]
         ).reshape(-1, 3)
