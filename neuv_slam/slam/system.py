@@ -194,12 +194,13 @@ class SlamSystem:
         ref = self._reference
         if ref is not None and (not self.traj.indices or ref[2] != self.traj.indices[-1]):
             ref = None
-        return _to_cpu({"last": self._last, "prev": self._prev, "reference": ref})
+        state = {"last": self._last, "prev": self._prev, "reference": ref}
+        return _map_tensors(state, lambda t: t.detach().cpu().clone())
 
     def start_from(self, state: dict) -> None:
         """Set the motion model to a motion_state(): the tracker process starts from the mapper's
         state (a fresh run after frame 0, or a checkpoint)."""
-        state = _to_device(state, self.device)
+        state = _map_tensors(state, lambda t: t.to(self.device))
         self._last, self._prev, self._reference = state["last"], state["prev"], state["reference"]
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> bool:
@@ -256,22 +257,12 @@ class SlamSystem:
         self.retries = int(state["retries"])
 
 
-def _to_cpu(x):
-    """x with every tensor in it (in dicts and tuples) detached and copied to the CPU."""
+def _map_tensors(x, fn: Callable[[torch.Tensor], torch.Tensor]):
+    """x with fn applied to every tensor in it (in dicts and tuples)."""
     if isinstance(x, torch.Tensor):
-        return x.detach().cpu().clone()
+        return fn(x)
     if isinstance(x, dict):
-        return {k: _to_cpu(v) for k, v in x.items()}
+        return {k: _map_tensors(v, fn) for k, v in x.items()}
     if isinstance(x, tuple):
-        return tuple(_to_cpu(v) for v in x)
-    return x
-
-
-def _to_device(x, device: torch.device):
-    if isinstance(x, torch.Tensor):
-        return x.to(device)
-    if isinstance(x, dict):
-        return {k: _to_device(v, device) for k, v in x.items()}
-    if isinstance(x, tuple):
-        return tuple(_to_device(v, device) for v in x)
+        return tuple(_map_tensors(v, fn) for v in x)
     return x
