@@ -70,6 +70,30 @@ def _masked_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     return torch.where(m, x, torch.zeros_like(x)).sum() / m.sum().clamp_min(1)
 
 
+def _sdf_band(
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    depth_gt: torch.Tensor,
+    truncation: float,
+    rays: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The SDF targets depth_gt - t (R, S) and the samples inside the truncation band (R, S) bool
+    of the rays `rays` (R,) bool."""
+    target = depth_gt[:, None] - t
+    return target, valid & rays[:, None] & (target.abs() < truncation)
+
+
+def _in_front(
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    depth_gt: torch.Tensor,
+    truncation: float,
+    rays: torch.Tensor,
+) -> torch.Tensor:
+    """The samples (R, S) bool of the rays `rays` (R,) bool in front of the truncation band."""
+    return valid & rays[:, None] & (t < depth_gt[:, None] - truncation)
+
+
 def _check_samples(
     sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor, depth_gt: torch.Tensor
 ) -> None:
@@ -162,8 +186,7 @@ def sdf_loss(
     """
     _check_samples(sdf, t, valid, depth_gt)
     rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
-    target = depth_gt[:, None] - t
-    band = valid & rays[:, None] & (target.abs() < truncation)
+    target, band = _sdf_band(t, valid, depth_gt, truncation, rays)
     sq = torch.where(band, (sdf - target) ** 2, torch.zeros_like(sdf))
     per_ray = sq.sum(dim=1) / band.sum(dim=1).clamp_min(1)
     if ray_weight is not None:
@@ -185,7 +208,7 @@ def free_space_loss(
     """
     _check_samples(sdf, t, valid, depth_gt)
     rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
-    front = valid & rays[:, None] & (t < depth_gt[:, None] - truncation)
+    front = _in_front(t, valid, depth_gt, truncation, rays)
     return _masked_mean((sdf - truncation) ** 2, front)
 
 
@@ -266,11 +289,10 @@ def ray_losses(
     residual = (render.depth - depth_gt).abs() * w
     depth = torch.where(has_depth, residual, 0.0) / has_depth.sum().clamp_min(1)
     rays = m & (depth_gt > 0)
-    target = depth_gt[:, None] - t
-    band = valid & rays[:, None] & (target.abs() < truncation)
+    target, band = _sdf_band(t, valid, depth_gt, truncation, rays)
     sq = torch.where(band, (sdf - target) ** 2, 0.0).sum(dim=1) / band.sum(dim=1).clamp_min(1)
     sdf_term = sq * w / rays.sum().clamp_min(1)
-    front = valid & rays[:, None] & (t < depth_gt[:, None] - truncation)
+    front = _in_front(t, valid, depth_gt, truncation, rays)
     free = torch.where(front, (sdf - truncation) ** 2, 0.0).sum(dim=1) / front.sum().clamp_min(1)
     return (
         weights.rgb * rgb
