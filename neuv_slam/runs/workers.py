@@ -21,7 +21,7 @@ import torch
 from neuv_slam.config import Config
 from neuv_slam.datasets import make_dataset
 from neuv_slam.runs.folder import load_checkpoint
-from neuv_slam.slam.system import SlamSystem
+from neuv_slam.slam.system import SlamSystem, map_tensors
 
 __all__ = [
     "FAIL_ENV",
@@ -29,7 +29,6 @@ __all__ = [
     "POLL_S",
     "Link",
     "child_main",
-    "clone_tensors",
     "map_loop",
     "track_loop",
 ]
@@ -183,15 +182,6 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
 # -- mapper --------------------------------------------------------------------------------------
 
 
-def clone_tensors(x):
-    """x with every tensor in it (nested dicts) detached and copied."""
-    if isinstance(x, torch.Tensor):
-        return x.detach().clone()
-    if isinstance(x, dict):
-        return {k: clone_tensors(v) for k, v in x.items()}
-    return x
-
-
 class _Publisher:
     """The mapper's side of the map's versions: the whole map as version 0, then deltas."""
 
@@ -201,7 +191,11 @@ class _Publisher:
         self.version = 0
         nmap = system.nmap
         upto = system.frames_done - 1
-        first = {"version": 0, "upto": upto, "nmap": clone_tensors(nmap.state_dict())}
+        first = {
+            "version": 0,
+            "upto": upto,
+            "nmap": map_tensors(nmap.state_dict(), lambda t: t.detach().clone()),
+        }
         link.maps.put({**first, "start": system.frames_done, "motion": system.motion_state()})
         self.since = nmap.hmv.counts()
         system.mapper.record_changes()

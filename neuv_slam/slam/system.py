@@ -25,7 +25,7 @@ from neuv_slam.slam.rays import FrameData, frame_to_device
 from neuv_slam.slam.tracker import Tracker, TrackResult, motion_model, predict_pose
 from neuv_slam.slam.trajectory import Trajectory
 
-__all__ = ["MIN_VALID_DEPTH_FRACTION", "SlamSystem", "initial_pose"]
+__all__ = ["MIN_VALID_DEPTH_FRACTION", "SlamSystem", "initial_pose", "map_tensors"]
 
 log = logging.getLogger("neuv_slam")
 
@@ -195,12 +195,12 @@ class SlamSystem:
         if ref is not None and (not self.traj.indices or ref[2] != self.traj.indices[-1]):
             ref = None
         state = {"last": self._last, "prev": self._prev, "reference": ref}
-        return _map_tensors(state, lambda t: t.detach().cpu().clone())
+        return map_tensors(state, lambda t: t.detach().cpu().clone())
 
     def start_from(self, state: dict) -> None:
         """Set the motion model to a motion_state(): the tracker process starts from the mapper's
         state (a fresh run after frame 0, or a checkpoint)."""
-        state = _map_tensors(state, lambda t: t.to(self.device))
+        state = map_tensors(state, lambda t: t.to(self.device))
         self._last, self._prev, self._reference = state["last"], state["prev"], state["reference"]
 
     def finish(self, stop: Callable[[], bool] = lambda: False) -> bool:
@@ -257,12 +257,12 @@ class SlamSystem:
         self.retries = int(state["retries"])
 
 
-def _map_tensors(x, fn: Callable[[torch.Tensor], torch.Tensor]):
+def map_tensors(x, fn: Callable[[torch.Tensor], torch.Tensor]):
     """x with fn applied to every tensor in it (in dicts and tuples)."""
     if isinstance(x, torch.Tensor):
         return fn(x)
     if isinstance(x, dict):
-        return {k: _map_tensors(v, fn) for k, v in x.items()}
+        return {k: map_tensors(v, fn) for k, v in x.items()}
     if isinstance(x, tuple):
-        return tuple(_map_tensors(v, fn) for v in x)
+        return tuple(map_tensors(v, fn) for v in x)
     return x
