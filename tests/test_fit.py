@@ -21,6 +21,7 @@ import torch
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
+from neuv_slam.geometry import pixel_rays
 from neuv_slam.metrics.image import psnr
 from neuv_slam.slam.system import SlamSystem
 
@@ -67,3 +68,26 @@ def test_fit_on_held_out_frames(fitted):
     assert np.mean(median_err) < 0.01  # away from silhouettes the surface is within a centimetre
     assert np.mean(depth_err) < 0.04
     assert np.mean(psnrs) > 19.5
+
+
+def test_render_image_equals_the_rays_rendered_uncut(fitted):
+    """render_image cuts rays to the map's box; the image must be that of the whole rays."""
+    system, ds = fitted
+    nmap = system.nmap
+    frame = ds[HELD_OUT[0]]
+    k = frame.intrinsics.downscaled(2)
+    c2w = torch.as_tensor(frame.c2w_gt).float()
+    rgb, depth = nmap.render_image(c2w, k, chunk=1000)
+    v, u = torch.meshgrid(torch.arange(k.height), torch.arange(k.width), indexing="ij")
+    o, d, z = pixel_rays(u.reshape(-1), v.reshape(-1), k.fx, k.fy, k.cx, k.cy, c2w)
+    far = torch.full((o.shape[0],), nmap.render_cfg.max_depth)
+    want_rgb, want_depth = torch.zeros(o.shape[0], 3), torch.zeros(o.shape[0])
+    for s in range(0, o.shape[0], 1000):  # the same chunks: samples are capped per chunk width
+        rr = nmap.render(o[s : s + 1000], d[s : s + 1000], far[s : s + 1000])
+        hit = rr.out.ok
+        idx = rr.kept[hit] + s
+        want_rgb[idx] = rr.out.color[hit]
+        want_depth[idx] = rr.out.depth[hit] * z[idx]
+    assert float((depth > 0).float().mean()) > 0.9
+    assert torch.equal(rgb.reshape(-1, 3), want_rgb)
+    assert torch.equal(depth.reshape(-1), want_depth)

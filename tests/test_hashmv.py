@@ -274,6 +274,19 @@ def test_locate_agrees_with_brute_force(device):
     ]
 
 
+def test_bounds_are_the_box_of_every_voxel():
+    m = HashMV(voxel_size=V, device="cpu")
+    assert m.bounds() is None
+    g = torch.Generator().manual_seed(4)
+    pts = jittered_points(g, 300, 6)
+    m.allocate(pts, torch.rand(300, generator=g) < 0.3)
+    lo, hi = m.bounds()
+    boxes_lo = torch.cat([m.sparse_keys * V, m.dense_keys * (V / 2)]).double()
+    boxes_hi = torch.cat([(m.sparse_keys + 1) * V, (m.dense_keys + 1) * (V / 2)]).double()
+    assert torch.allclose(lo.double(), boxes_lo.min(dim=0).values, atol=1e-9)
+    assert torch.allclose(hi.double(), boxes_hi.max(dim=0).values, atol=1e-9)
+
+
 def test_far_and_empty_queries_are_absent_not_errors():
     m = HashMV(V)
     empty_level, empty_id = m.locate(torch.rand(5, 3))

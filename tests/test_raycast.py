@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from neuv_slam.render.raycast import lattice_segments, pack_valid, split_segments
+from neuv_slam.render.raycast import clip_to_box, lattice_segments, pack_valid, split_segments
 
 CELL = 0.2
 
@@ -111,6 +111,37 @@ def test_float32_agrees_with_float64():
     long = a.valid & b.valid & (a.t_out - a.t_in > 1e-4)
     assert torch.equal(a.keys[long], b.keys[long])
     assert torch.allclose(a.t_in[long], b.t_in[long].double(), atol=1e-5)
+
+
+def _clip_one(o, d, near, far, lo, hi):
+    """Slow twin of clip_to_box: one ray, one axis at a time, in Python floats."""
+    start, end = near, far
+    for a in range(3):
+        if d[a] == 0:
+            if not lo[a] <= o[a] <= hi[a]:
+                return near, near
+            continue
+        t0, t1 = (lo[a] - o[a]) / d[a], (hi[a] - o[a]) / d[a]
+        start, end = max(start, min(t0, t1)), min(end, max(t0, t1))
+    return (start, end) if start <= end else (near, near)
+
+
+def test_clip_to_box_matches_a_per_ray_loop():
+    o, d, near, far = _random_rays(64, seed=3)
+    o[6] = torch.tensor([5.0, 0.0, 0.0], dtype=o.dtype)  # outside, parallel to two axes, missing
+    d[6] = torch.tensor([0.0, 1.0, 0.0], dtype=o.dtype)
+    lo = torch.tensor([-0.7, -0.6, -0.8], dtype=o.dtype)
+    hi = torch.tensor([0.8, 0.5, 0.4], dtype=o.dtype)
+    cut_near, cut_far = clip_to_box(o, d, near, far, lo, hi)
+    hits = 0
+    for r in range(o.shape[0]):
+        want = _clip_one(
+            o[r].tolist(), d[r].tolist(), float(near[r]), float(far[r]), lo.tolist(), hi.tolist()
+        )
+        assert (float(cut_near[r]), float(cut_far[r])) == pytest.approx(want, abs=1e-12)
+        hits += want[1] > want[0]
+    assert 10 < hits < 60  # both cases are exercised
+    assert float(cut_far[6]) == float(cut_near[6])
 
 
 def test_bad_input_raises():

@@ -120,6 +120,15 @@ class HashMV:
         """(V, 3) int64 dense-lattice coordinates of each vertex (position = coords * dense_size)."""
         return self._index.vertex_coords
 
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Corners lo, hi (3,) float32 world metres of the smallest box holding every voxel, or None
+        for an empty map (every voxel corner is a vertex, so the vertices' box is the voxels')."""
+        coords = self.vertex_coords
+        if coords.shape[0] == 0:
+            return None
+        size = self.voxel_size / 2
+        return coords.min(dim=0).values * size, coords.max(dim=0).values * size
+
     # -- keys ------------------------------------------------------------------------------------------
     def _scaled(self, points: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
         """points / dense_size, checked to be (N, 3) float and finite.

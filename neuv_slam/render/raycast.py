@@ -22,7 +22,14 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["LatticeSegments", "check_rays", "lattice_segments", "pack_valid", "split_segments"]
+__all__ = [
+    "LatticeSegments",
+    "check_rays",
+    "clip_to_box",
+    "lattice_segments",
+    "pack_valid",
+    "split_segments",
+]
 
 
 class LatticeSegments(NamedTuple):
@@ -59,6 +66,37 @@ def check_rays(
     for name, x in (("rays_o", rays_o), ("rays_d", rays_d), ("near", near), ("far", far)):
         if x.numel() and not bool(torch.isfinite(x).all()):
             raise ValueError(f"rays: {name} contains NaN or Inf")
+
+
+def clip_to_box(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """[near, far] of each ray cut to the part inside the axis-aligned box [lo, hi] (slab test).
+
+    rays_o: (R, 3) world metres; rays_d: (R, 3) directions, world; near, far: (R,) metres along the
+    ray; lo, hi: (3,) world metres, the box's corners. Returns (near, far) (R,); a ray that misses
+    the box (or whose [near, far] lies outside it) gets far = near = its near (no segment). An axis the ray runs parallel to constrains nothing when
+    the origin lies within the box's extent on it, and excludes the ray otherwise.
+    """
+    with torch.no_grad():
+        o, d = rays_o.detach(), rays_d.detach()
+        parallel = d == 0
+        safe_d = torch.where(parallel, torch.ones_like(d), d)
+        t0, t1 = (lo - o) / safe_d, (hi - o) / safe_d
+        enter, leave = torch.minimum(t0, t1), torch.maximum(t0, t1)
+        inside = (o >= lo) & (o <= hi)
+        inf = torch.full_like(enter, torch.inf)
+        enter = torch.where(parallel, torch.where(inside, -inf, inf), enter)
+        leave = torch.where(parallel, torch.where(inside, inf, -inf), leave)
+        new_near = torch.maximum(near, enter.max(dim=1).values)
+        new_far = torch.minimum(far, leave.min(dim=1).values)
+        miss = new_near > new_far
+        return torch.where(miss, near, new_near), torch.where(miss, near, new_far)
 
 
 def _midpoint_keys(

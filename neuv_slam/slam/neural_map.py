@@ -17,6 +17,7 @@ from neuv_slam.geometry import pixel_rays
 from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, ray_losses, total_loss
+from neuv_slam.render.raycast import clip_to_box
 from neuv_slam.render.sampling import RaySamples, sample_rays
 from neuv_slam.render.volume import RenderOut, render_samples
 from neuv_slam.slam.rays import FrameData, RayBatch
@@ -31,6 +32,9 @@ FAR_TRUNCATIONS = 2.0
 # Metres: the outlier test's median residual is at least this, so that a batch fitting almost
 # perfectly does not drop every ray with a millimetre of error.
 OUTLIER_FLOOR_M = 1e-3
+# render_image enlarges the map's box by this fraction of the voxel edge, far above float rounding of
+# the ray depths, so that a cut never falls inside a voxel.
+BOX_MARGIN = 1e-2
 
 
 @dataclass
@@ -241,10 +245,18 @@ class NeuralMap:
         max_depth: float | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Render a full view: c2w (4, 4). Returns rgb (H, W, 3) in [0, 1] and z-depth (H, W) metres
-        (0 where the ray hit no voxel)."""
+        (0 where the ray hit no voxel).
+
+        Rays are first cut to the map's bounding box, slightly enlarged: the cut parts hold no
+        voxel, so the samples, and the image, are those of the uncut rays; only the lattice
+        traversal of empty space beyond the map is saved."""
         k = intrinsics
         far_value = self.render_cfg.max_depth if max_depth is None else max_depth
         c2w = c2w.to(self.device, torch.float32)
+        box = self.hmv.bounds()
+        if box is not None:
+            margin = BOX_MARGIN * self.hmv.voxel_size
+            box = (box[0] - margin, box[1] + margin)
         v, u = torch.meshgrid(
             torch.arange(k.height, device=self.device),
             torch.arange(k.width, device=self.device),
@@ -256,7 +268,10 @@ class NeuralMap:
         for s in range(0, u.numel(), chunk):
             o, d, z = pixel_rays(u[s : s + chunk], v[s : s + chunk], k.fx, k.fy, k.cx, k.cy, c2w)
             far = torch.full((o.shape[0],), far_value, device=self.device)
-            rr = self.render(o, d, far)
+            near = torch.zeros_like(far)
+            if box is not None:
+                near, far = clip_to_box(o, d, near, far, *box)
+            rr = self.render(o, d, far, near=near)
             idx = rr.kept + s
             hit = rr.out.ok
             rgb[idx[hit]] = rr.out.color[hit]
