@@ -70,6 +70,7 @@ mapping:
   first_iters: 100
   final_iters: 1500     # global refinement over all keyframes after the last frame (not in the paper),
   final_visits: 76      # at most, and fewer for few keyframes (config.py)
+  final_share: 1.0      # and at most mapping.iters steps per mapped frame (config.py)
   every: 1
   window: 4
   keyframe_policy: overlap

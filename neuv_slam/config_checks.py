@@ -110,6 +110,12 @@ def _optimisation(cfg: Config) -> None:
         ">= 0 (0 = always final_iters)",
         cfg.mapping.final_visits,
     )
+    check(
+        cfg.mapping.final_share >= 0,
+        "mapping.final_share",
+        ">= 0 (0 = no bound by the run's length)",
+        cfg.mapping.final_share,
+    )
     for name in ("lr_field", "lr_feature", "lr_decoder", "lr_pose"):
         value = getattr(cfg.mapping, name)
         check(value >= 0, f"mapping.{name}", ">= 0 (0 = frozen)", value)

@@ -196,6 +196,9 @@ class MappingConfig:
     # run (few keyframes) refines briefly (Mapper.refinement_steps; 0 = always final_iters). 76
     # leaves the runs of docs/results.md at their cap (built-in scene, Replica and TUM excerpts).
     final_visits: float = 76.0
+    # ... and at most this many times mapping.iters per mapped frame, so that a short run's
+    # refinement is short too (0 = no such bound; Mapper.refinement_steps).
+    final_share: float = 1.0
     every: int = 1  # map every n-th tracked frame
     window: int = 4  # keyframes optimised with the current frame
     keyframe_policy: Literal["interval", "overlap"] = "overlap"  # how keyframes are chosen

@@ -118,12 +118,13 @@ def test_a_paused_refinement_resumes_to_the_same_end(tmp_path, make_folder):
 def test_sigint_during_the_refinement_leaves_a_resumable_run(tmp_path, make_folder):
     root = make_folder(n=4)
     cfg = _config(tmp_path, root).read_text()
-    cfg = cfg.replace("final_iters: 4", "final_iters: 3000\n  final_visits: 0")
+    # Long enough (about 10 s here) for the signal to arrive during it.
+    cfg = cfg.replace("final_iters: 4", "final_iters: 600\n  final_visits: 0\n  final_share: 0")
     (tmp_path / "long.yaml").write_text(cfg)
     out = tmp_path / "run"
     env = sf.cli_env()
     proc = sf.start_cli([str(tmp_path / "long.yaml"), "--output", str(out)], env, tmp_path / "a")
-    sf.wait_for_log(out / "log.txt", r"final refinement: 3000 iterations", proc, timeout=120)
+    sf.wait_for_log(out / "log.txt", r"final refinement: 600 iterations", proc, timeout=120)
     proc.send_signal(signal.SIGINT)
     code, err = sf.finish(proc, tmp_path / "a", timeout=60)
     assert code == 130, err

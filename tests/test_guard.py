@@ -73,23 +73,22 @@ def test_an_unrelated_frame_is_lost_not_mapped_and_tracking_reacquires(tmp_path_
     bad = dataclasses.replace(
         frames[12], depth=depth.astype(np.float32), rgb=rgb.astype(np.float32)
     )
-    runs = {}
-    for name, seq in (("clean", frames), ("bad", [*frames[:12], bad, *frames[13:]])):
-        system = SlamSystem(cfg, "cpu")
-        voxels = []
-        for frame in seq:
-            system.process(frame)
-            voxels.append(system.nmap.hmv.num_sparse + system.nmap.hmv.num_dense)
-        est, gt = system.traj.arrays()
-        runs[name] = (system, voxels, ate(est, gt)["rmse_cm"])
-    system, voxels, bad_ate = runs["bad"]
+    system = SlamSystem(cfg, "cpu")
+    voxels = []
+    for frame in [*frames[:12], bad, *frames[13:]]:
+        system.process(frame)
+        voxels.append(system.nmap.hmv.num_sparse + system.nmap.hmv.num_dense)
+    est, gt = system.traj.arrays()
+    bad_ate = ate(est, gt)["rmse_cm"]
     assert [s["frame"] for s in system.skipped] == [12]
     assert system.skipped[0]["reason"].startswith("lost: ")
     assert voxels[12] == voxels[11]  # not integrated
     assert 12 not in [kf.index for kf in system.mapper.keyframes]
-    clean_ate = runs["clean"][2]
+    # The clean sequence: the shared reference run (its refinement leaves the online poses alone).
+    _, clean = sf.sequential_run(tmp_path_factory, sf.scene_cache(tmp_path_factory))
+    clean_ate = clean["ate_online"]["rmse_cm"]
     print(f"ATE clean {clean_ate:.2f} cm, with the lost frame {bad_ate:.2f} cm:", system.skipped)
     assert bad_ate <= 2 * clean_ate
-    assert not runs["clean"][0].skipped  # and no false alarm on the clean sequence
+    assert clean["skipped_frames"]["count"] == 0  # and no false alarm on the clean sequence
     # kept at the motion model's prediction (the last pose), not at the odometry's jump
     np.testing.assert_array_equal(system.traj.c2w[12], system.traj.c2w[11])

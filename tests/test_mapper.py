@@ -169,7 +169,8 @@ def test_the_refinement_length_follows_the_keyframes_pixels():
     from neuv_slam.slam.mapper import Mapper
 
     mapper = Mapper.__new__(Mapper)  # only the keyframes and the config matter here
-    mapper.cfg = MappingConfig(rays=2048, final_iters=1500, final_visits=76.0)
+    mapper.cfg = MappingConfig(rays=2048, final_iters=1500, final_visits=76.0, final_share=0.0)
+    mapper.mapped_frames = 3
     kept = int(0.05 * 640 * 480)
     mapper.keyframes = [SimpleNamespace(u=torch.zeros(kept))]
     assert mapper.refinement_steps() == 570  # ceil(76 * 15360 / 2048)
@@ -180,6 +181,40 @@ def test_the_refinement_length_follows_the_keyframes_pixels():
     mapper.cfg.final_visits = 0
     mapper.keyframes = mapper.keyframes[:1]
     assert mapper.refinement_steps() == 1500
+
+
+def test_the_refinement_is_no_longer_than_the_runs_mapping():
+    """mapping.final_share: at most final_share x mapping.iters steps per mapped frame; a
+    checkpoint from before the count (mapped_frames None) is not bounded by it."""
+    from types import SimpleNamespace
+
+    from neuv_slam.config import MappingConfig
+    from neuv_slam.slam.mapper import Mapper
+
+    mapper = Mapper.__new__(Mapper)
+    mapper.cfg = MappingConfig(rays=2048, iters=15, final_iters=1500, final_visits=76.0)
+    mapper.keyframes = [SimpleNamespace(u=torch.zeros(int(0.05 * 640 * 480)))]
+    mapper.mapped_frames = 3
+    assert mapper.refinement_steps() == 45  # 1.0 x 15 x 3, under the visits' 570
+    mapper.mapped_frames = 100
+    assert mapper.refinement_steps() == 570  # now the visits bound
+    mapper.cfg.final_share = 0.5
+    mapper.mapped_frames = 20
+    assert mapper.refinement_steps() == 150
+    mapper.mapped_frames = None
+    assert mapper.refinement_steps() == 570
+
+
+def test_mapped_frames_count_and_survive_a_checkpoint(tmp_path_factory):
+    cfg = sf.slam_config(sf.scene_cache(tmp_path_factory), "data.max_frames=3")
+    ds = make_dataset(cfg.data)
+    system = SlamSystem(cfg, "cpu")
+    for i in range(3):
+        system.mapper.step(system.to_device(ds[i]), torch.as_tensor(ds[i].c2w_gt).float())
+    assert system.mapper.mapped_frames == 3
+    again = SlamSystem(cfg, "cpu")
+    again.mapper.load_state_dict(system.mapper.state_dict())
+    assert again.mapper.mapped_frames == 3
 
 
 def test_a_frame_over_the_voxel_cap_is_not_integrated_nor_mapped(tmp_path_factory, caplog):

@@ -77,6 +77,8 @@ def test_a_signal_leaves_checkpoint_and_resume_completes_identically(
     assert metrics["complete"] is False and metrics["frames"] == done and not is_complete(out)
     stamps, _ = read_tum(out / "traj_est.tum")
     assert len(stamps) == done and (out / "mesh.ply").stat().st_size > 0
+    if sig == signal.SIGTERM:
+        return  # both signals set the same flag (runs.signals): one resume suffices
 
     code, err = sf.run_cli(["--resume", str(out)], env, tmp_path / "resume", timeout=180)
     assert code == 0, err

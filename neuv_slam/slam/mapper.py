@@ -151,6 +151,9 @@ class Mapper:
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.keyframes: list[Keyframe] = []
         self.frames_since_kf = 0
+        # Frames integrated and mapped so far; None after loading a checkpoint from before it was
+        # kept (the refinement is then not bounded by it).
+        self.mapped_frames: int | None = 0
         self.iter_ms: list[float] = []
         self.optimizers = field_optimizers(self.nmap.field, self.cfg)
         self._paused: dict | None = None  # a refinement stopped midway (refine_keyframes)
@@ -205,6 +208,8 @@ class Mapper:
         coverage = self._integrate(frame, c2w, first)
         if coverage is None:
             return c2w
+        if self.mapped_frames is not None:
+            self.mapped_frames += 1
         window = self._window()
         refine = self.cfg.refine_poses and not first
         xi_cur = torch.zeros(6, device=c2w.device, requires_grad=refine)
@@ -326,18 +331,26 @@ class Mapper:
         return True
 
     def refinement_steps(self) -> int:
-        """The global refinement's length: `mapping.final_iters` at most, and no more than draw
-        each kept keyframe pixel `mapping.final_visits` times on average (each step draws
-        `mapping.rays` rays over all keyframes), so that its cost follows the keyframes' pixels.
+        """The global refinement's length: `mapping.final_iters` at most, no more than draw each
+        kept keyframe pixel `mapping.final_visits` times on average (each step draws
+        `mapping.rays` rays over all keyframes), so that its cost follows the keyframes' pixels,
+        and no more than `mapping.final_share` x `mapping.iters` per mapped frame, so that it
+        never outlasts the run's own mapping by much.
 
-        The measured runs kept their length: the built-in scene's 12 keyframes at 320x240 need
-        1710 steps for 76 visits (cap 1500), the Replica excerpt's 2 at 1200x680 3029 (cap 3000);
-        one keyframe at 640x480 gets 570.
+        The full sequences of the paper keep their cap (Replica's 2000 frames, TUM's and ScanNet's
+        hundreds); the built-in scene's 120 frames at 320x240 and the TUM excerpt's 144 too
+        (1800 and 2160 steps by the share, 1710 and 4560 by the visits, cap 1500). A 3-frame run
+        gets 45 steps instead of 570, the Replica excerpt's 20 frames 300 instead of 3000.
         """
-        if self.cfg.final_visits <= 0:
-            return self.cfg.final_iters
-        kept = sum(kf.u.numel() for kf in self.keyframes)
-        return min(self.cfg.final_iters, math.ceil(self.cfg.final_visits * kept / self.cfg.rays))
+        steps = self.cfg.final_iters
+        if self.cfg.final_visits > 0:
+            kept = sum(kf.u.numel() for kf in self.keyframes)
+            steps = min(steps, math.ceil(self.cfg.final_visits * kept / self.cfg.rays))
+        if self.cfg.final_share > 0 and self.mapped_frames is not None:
+            steps = min(
+                steps, math.ceil(self.cfg.final_share * self.cfg.iters * self.mapped_frames)
+            )
+        return steps
 
     def _refinement(self, iters: int) -> tuple[list[torch.Tensor], torch.optim.Adam | None, int]:
         """Pose updates, their optimiser and the first step: fresh, or those of a paused
@@ -364,6 +377,7 @@ class Mapper:
         return {
             "keyframes": [kf.to_state() for kf in self.keyframes],
             "frames_since_kf": self.frames_since_kf,
+            "mapped_frames": self.mapped_frames,
             "optimizers": [opt.state_dict() for opt in self.optimizers],
             "gen": self.gen.get_state(),
             "iter_ms": list(self.iter_ms),
@@ -373,6 +387,7 @@ class Mapper:
     def load_state_dict(self, state: dict) -> None:
         self.keyframes = [Keyframe.from_state(kf) for kf in state["keyframes"]]
         self.frames_since_kf = state["frames_since_kf"]
+        self.mapped_frames = state.get("mapped_frames")
         self.optimizers = field_optimizers(self.nmap.field, self.cfg)
         # Checkpoints written before mapping.vertex_optimizer hold the one dense Adam as "optimizer".
         saved_opts = state["optimizers"] if "optimizers" in state else [state["optimizer"]]
