@@ -23,6 +23,7 @@ import torch
 
 from neuv_slam.config import Config, ConfigError, config_to_dict, load_config, save_config
 from neuv_slam.datasets import DatasetError, RGBDDataset, make_dataset
+from neuv_slam.datasets.realsense import is_live_root
 from neuv_slam.runs.folder import (
     CheckpointError,
     Interrupted,
@@ -210,6 +211,14 @@ def _prepare(args: argparse.Namespace) -> tuple[Config, RGBDDataset, Path]:
     viewer = ["output.viewer=rerun"] if args.viewer else []
     cfg = load_config(config_path, [*args.overrides, *viewer], args.preset)
     _check_device(cfg)
+    if cfg.data.dataset == "realsense" and is_live_root(cfg.data.root):
+        if args.resume:
+            raise ConfigError(f"--resume {args.resume}: a live camera's run cannot be continued")
+        if cfg.slam.mode != "sequential":
+            raise ConfigError(
+                f"slam.mode={cfg.slam.mode}: a live camera (data.root={cfg.data.root!r}) needs "
+                "slam.mode=sequential (the processes would each open the camera)"
+            )
     if args.resume:
         out_dir = Path(args.resume)
         _check_resume_data(cfg, out_dir)
@@ -272,6 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 1
     finally:
+        dataset.close()
         _close_log(log_handler)
     if "ate" in metrics:
         print(f"ATE RMSE {metrics['ate']['rmse_cm']:.2f} cm over {metrics['frames']} frames")

@@ -237,6 +237,24 @@ def first_frame_without_depth(env: Env):
     return [str(env.cfg)], "depth/0.png) has no valid depth"
 
 
+def live_camera_in_two_processes(env: Env):
+    sets = ["data.dataset=realsense", "data.root=live", "slam.mode=multiprocess"]
+    argv = [str(env.cfg), *[a for x in sets for a in ("--set", x)]]
+    return (
+        argv,
+        "slam.mode=multiprocess: a live camera (data.root='live') needs slam.mode=sequential",
+    )
+
+
+def live_camera_resumed(env: Env):
+    run = env.tmp / "first_run"
+    assert main([str(env.cfg), "--output", str(run)]) == 0
+    metrics = run / "metrics.json"
+    metrics.write_text(metrics.read_text().replace('"complete": true', '"complete": false'))
+    argv = ["--resume", str(run), "--set", "data.dataset=realsense", "--set", "data.root=live"]
+    return argv, "a live camera's run cannot be continued"
+
+
 CASES: dict[str, Callable[[Env], tuple[list[str], str]]] = {
     # 5: own-folder naming
     "stray file among numbered frames": stray_file,
@@ -272,6 +290,8 @@ CASES: dict[str, Callable[[Env], tuple[list[str], str]]] = {
     "config not utf-8": config_not_utf8,
     "index file not utf-8": index_not_utf8,
     "resume changes data": resume_changes_data,
+    "live camera resumed": live_camera_resumed,
+    "live camera in two processes": live_camera_in_two_processes,
     # 10: YAML errors
     "yaml syntax error": yaml_syntax_error,
     "missing inherit_from": missing_inherit_from,

@@ -4,7 +4,10 @@ order, live capture; and the real seam where pyrealsense2 is installed."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
+import itertools
+import time
 
 import numpy as np
 import pytest
@@ -88,13 +91,54 @@ def test_overrides_and_processing(fake):
     np.testing.assert_array_equal(ds[1].depth, fake[2].depth[1::2, 1::2] / np.float32(500))
 
 
-def test_live_camera_captures_max_frames(fake):
+class FakeCamera(FakeSource):
+    """A live camera: _frames() over and over at `rate` framesets per second, new timestamps."""
+
+    rate = 500.0
+    opened = 0
+    closed = 0
+
+    def stream(self):
+        FakeCamera.opened += 1
+        try:
+            for i in itertools.count():
+                time.sleep(1.0 / self.rate)
+                f = self.frames[i % N]
+                yield dataclasses.replace(f, timestamp=1000.0 + i / self.rate)
+        finally:
+            FakeCamera.closed += 1
+
+
+@pytest.fixture
+def camera(monkeypatch):
+    monkeypatch.setattr(RealSenseDataset, "source_class", FakeCamera)
+    FakeCamera.opened = FakeCamera.closed = 0
+    return _frames()
+
+
+def test_live_camera_takes_the_newest_frameset_and_counts_the_dropped(camera):
     with pytest.raises(DatasetError, match=r"live RealSense camera needs data.max_frames"):
         _open("live")
-    ds = _open("123456789012", max_frames=2, start=1, stride=2)
-    assert len(ds) == 2 and ds[1].timestamp == fake[3].timestamp
-    assert FakeSource.plays == 1  # captured once, held in memory
-    assert len(ds._cache) == 4
+    with pytest.raises(DatasetError, match=r"data.start \(0\) and data.stride \(2\) apply to"):
+        _open("live", max_frames=4, stride=2)
+    ds = _open("123456789012", max_frames=5)
+    assert ds.live and len(ds) == 5 and ds.depth_scale == 1000.0
+    stamps = []
+    for frame in ds:
+        time.sleep(0.05)  # a slow run: about 25 framesets arrive meanwhile
+        stamps.append(frame.timestamp)
+    assert np.all(np.diff(stamps) > 0)
+    assert ds[2].timestamp == stamps[2]  # taken frames are kept for the outputs
+    stats = ds.live_stats()
+    assert stats["taken"] == 5 and stats["dropped"] >= 40
+    assert stats["received"] >= stats["taken"] + stats["dropped"]
+    # every frameset delivered up to the last one taken was taken or dropped
+    assert round((stamps[-1] - 1000.0) * FakeCamera.rate) + 1 <= stats["taken"] + stats["dropped"]
+    ds.close()
+    deadline = time.time() + 2
+    while FakeCamera.closed == 0 and time.time() < deadline:
+        time.sleep(0.01)
+    assert FakeCamera.opened == FakeCamera.closed == 1  # the camera is released
 
 
 def test_empty_recording(monkeypatch):

@@ -168,6 +168,19 @@ class RGBDDataset(abc.ABC):
         """(4, 4) float64 ground-truth camera-to-world of frame i, without loading images."""
         return self._raw_pose(self._indices[i])
 
+    @property
+    def live(self) -> bool:
+        """Whether frames come from a live source (datasets/live.py): then a stop request ends
+        the input, as the end of a recording would, and `live_stats` says what was dropped."""
+        return False
+
+    def live_stats(self) -> dict | None:
+        """A live source's frame counts ("received", "taken", "dropped"); None for recordings."""
+        return None
+
+    def close(self) -> None:  # noqa: B027 - optional: only live sources hold a device
+        """Release the source (a live camera); a no-op for files."""
+
     def __len__(self) -> int:
         return len(self._indices)
 

@@ -9,7 +9,11 @@ The colour stream's own distortion model is not applied (D400 colour streams rep
 
 A recorded .bag is played back once when opened (not in real time) to count its framesets, and
 then frame by frame as the run reads it (a backward read plays it again from the start). A live
-camera gives data.max_frames framesets, captured when the dataset is opened and held in memory.
+camera is read as it delivers (datasets/live.py): each frame the run asks for is the newest
+frameset, those that came while the run was busy are dropped and counted (`live_stats`, into
+metrics.json), and the run ends after data.max_frames frames or at Ctrl-C, which for a live camera
+is the end of the input, not an interruption. The frames taken are held in memory (raw, about
+1 MB per 640x480 frameset) for the outputs that look at them again after the run.
 
 All pyrealsense2 calls are in `PyRealSenseSource`, a thin seam yielding `RealSenseFrame`s: the
 loader's frame assembly is tested with a fake source, without a camera.
@@ -17,7 +21,6 @@ loader's frame assembly is tested with a fake source, without a camera.
 
 from __future__ import annotations
 
-import itertools
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,10 +32,17 @@ from neuv_slam.datasets import register_dataset
 from neuv_slam.datasets.base import DatasetError, RawImages, RGBDDataset
 from neuv_slam.datasets.files import check_depth
 from neuv_slam.datasets.frame import Intrinsics
+from neuv_slam.datasets.live import LiveFeed, StreamEnded
 
-__all__ = ["PyRealSenseSource", "RealSenseDataset", "RealSenseFrame"]
+__all__ = ["PyRealSenseSource", "RealSenseDataset", "RealSenseFrame", "is_live_root"]
 
 _WAIT_MS = 2000  # a frameset not ready after this long: the recording has ended
+_LIVE_TIMEOUT_S = 5.0  # a live camera that delivers nothing for this long has stopped
+
+
+def is_live_root(root: str) -> bool:
+    """Whether data.root names a live camera ("live" or a serial number) rather than a .bag."""
+    return not root.lower().endswith(".bag")
 
 
 @dataclass(frozen=True)
@@ -60,7 +70,7 @@ class PyRealSenseSource:
             ) from e
         self.rs = rs
         self.root = root
-        self.live = not root.lower().endswith(".bag")
+        self.live = is_live_root(root)
         if not self.live and not Path(root).expanduser().is_file():
             raise DatasetError(f"RealSense recording not found: {root} (data.root)")
 
@@ -141,19 +151,13 @@ class RealSenseDataset(RGBDDataset):
         self._next = 0  # raw index of the frameset the cursor yields next
         self._current: RealSenseFrame | None = None
         self._cache: list[RealSenseFrame] | None = None
+        self._feed: LiveFeed[RealSenseFrame] | None = None
         if self._source.live:
-            if self.cfg.max_frames < 1:
-                raise DatasetError(
-                    "a live RealSense camera needs data.max_frames (the framesets captured)"
-                )
-            want = self.cfg.start + self.cfg.stride * (self.cfg.max_frames - 1) + 1
-            self._cache = list(itertools.islice(self._source.stream(), want))
-            frames = self._cache
-        else:
-            frames = self._source.stream()
+            self._open_live()
+            return
         self._stamps: list[tuple[float, float]] = []
         first = None
-        for f in frames:  # a recording is played through once: its length and times
+        for f in self._source.stream():  # a recording is played through once: its length and times
             if first is None:
                 first = f
             self._stamps.append((f.timestamp, f.depth_timestamp))
@@ -163,13 +167,52 @@ class RealSenseDataset(RGBDDataset):
         if self.cfg.depth_scale is None:
             self.depth_scale = first.depth_scale
 
+    def _open_live(self) -> None:
+        if self.cfg.max_frames < 1:
+            raise DatasetError(
+                "a live RealSense camera needs data.max_frames (the most frames the run takes; "
+                "Ctrl-C ends it sooner)"
+            )
+        if self.cfg.start != 0 or self.cfg.stride != 1:
+            raise DatasetError(
+                f"a live RealSense camera takes the newest frameset each time: data.start "
+                f"({self.cfg.start}) and data.stride ({self.cfg.stride}) apply to recordings only"
+            )
+        self._feed = LiveFeed(self._source.stream(), _LIVE_TIMEOUT_S)
+        self._cache = []
+        self._first = self._frameset(0)
+        if self.cfg.depth_scale is None:
+            self.depth_scale = self._first.depth_scale
+
     @property
     def sequence(self) -> str:
         return Path(self.cfg.root).stem
 
+    @property
+    def live(self) -> bool:
+        return self._feed is not None
+
+    def live_stats(self) -> dict | None:
+        if self._feed is None:
+            return None
+        return self._feed.stats()
+
+    def close(self) -> None:
+        if self._feed is not None:
+            self._feed.close()
+
     def _frameset(self, raw_i: int) -> RealSenseFrame:
-        if self._cache is not None:
-            return self._cache[raw_i]
+        if self._feed is not None:
+            with self._lock:
+                while len(self._cache) <= raw_i:  # frames are taken in order, each the newest
+                    try:
+                        self._cache.append(self._feed.take())
+                    except StreamEnded as e:
+                        raise DatasetError(
+                            f"RealSense {self.cfg.root!r} stopped after {len(self._cache)} "
+                            f"frames: {e}"
+                        ) from e
+                return self._cache[raw_i]
         with self._lock:
             if self._cursor is None or raw_i < self._next - 1:
                 self._cursor, self._next = self._source.stream(), 0
@@ -187,7 +230,7 @@ class RealSenseDataset(RGBDDataset):
             return self._current
 
     def _raw_len(self) -> int:
-        return len(self._stamps)
+        return self.cfg.max_frames if self._feed is not None else len(self._stamps)
 
     def _raw_intrinsics(self) -> tuple[Intrinsics, str]:
         return self._first.intrinsics, f"the colour stream of RealSense {self.cfg.root!r}"
@@ -198,7 +241,11 @@ class RealSenseDataset(RGBDDataset):
         return RawImages(f.color, check_depth(f.depth, self.depth_scale, where), where, where)
 
     def _raw_timestamp(self, raw_i: int) -> float:
+        if self._feed is not None:
+            return self._frameset(raw_i).timestamp
         return self._stamps[raw_i][0]
 
     def _raw_depth_timestamp(self, raw_i: int) -> float:
+        if self._feed is not None:
+            return self._frameset(raw_i).depth_timestamp
         return self._stamps[raw_i][1]

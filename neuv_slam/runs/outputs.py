@@ -188,6 +188,14 @@ def write_run_outputs(
         metrics["ate_online"]["protocol"] += (
             "; each frame's pose as tracked online (traj_online.tum)"
         )
+    live = dataset.live_stats()
+    if live is not None:
+        metrics["live"] = {
+            **live,
+            "protocol": "received: framesets the camera delivered during the run; taken: those "
+            "processed (one per frame, each the newest); dropped: those replaced by a newer one "
+            "while the run was busy",
+        }
     if same_volume is not None:
         metrics["same_volume"] = same_volume
     elif cfg.eval.same_volume_every > 0:

@@ -8,6 +8,10 @@ is processed (a corrupt image, a frame of another size, ...) does the same and r
 naming the frame and its files: the frame is not booked, so once the file is fixed `--resume`
 processes it again (a frame that failed during mapping may have left part of its update in the
 map). A frame without usable depth is not an error: it is skipped (SlamSystem.track).
+
+A live camera (`RGBDDataset.live`) has no end of its own: there the first Ctrl-C ends its input,
+and the run finishes as at the end of a recording (final refinement, every output, complete); a
+second one interrupts the refinement as above.
 """
 
 from __future__ import annotations
@@ -102,6 +106,10 @@ def _process_frames(
     frames = dataset.frames(cfg.data.prefetch, start)
     with contextlib.closing(frames), contextlib.closing(bar):
         for i in range(start, len(dataset)):
+            if stop.set and dataset.live:  # the end of a live camera's input, not of the run
+                log.info("%s: the live input ends after %d frames", stop.signal_name, i)
+                stop.clear()
+                return None
             if stop.set:
                 return _Stop(f"interrupted ({stop.signal_name}) before frame {i}")
             try:

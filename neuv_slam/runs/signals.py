@@ -29,6 +29,10 @@ class StopFlag:
     def __call__(self) -> bool:
         return self.set
 
+    def clear(self) -> None:
+        """Forget the request once it is served (a live run's Ctrl-C ends its input only)."""
+        self.signal_name = None
+
     def __enter__(self) -> StopFlag:
         if threading.current_thread() is not threading.main_thread():
             return self
