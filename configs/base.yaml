@@ -53,7 +53,7 @@ tracking:
   lr_rot: 0.01
   lr_final: 0.1
   beta1: 0.5
-  damping: 0.01
+  damping: 1.0
   border: 20
   motion: auto           # gauss_newton: odometry and the last pose; paper: the last pose
   outlier_factor: 10.0

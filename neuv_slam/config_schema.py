@@ -145,7 +145,10 @@ class TrackingConfig:
     lr_rot: float = 0.01  # Adam learning rate of the pose's rotation update (radians)
     lr_final: float = 0.1  # the rate decays exponentially to lr x lr_final at the last iteration
     beta1: float = 0.5  # Adam's momentum (0.9 overshoots within 10-30 iterations)
-    damping: float = 1e-2  # gauss_newton: Marquardt's initial lambda (x diag of J^T J)
+    # gauss_newton: Marquardt's initial lambda (x diag of J^T J). 1 rather than 0.01: the per-ray
+    # model overshoots, and from 0.01 most first steps were undone (TUM excerpt: 37 % of first
+    # steps kept, against 81 %); better on 5 of 6 rows of docs/results.md, "2026-12-17 (evening)".
+    damping: float = 1.0
     border: int = 20  # pixels ignored at each image border when sampling rays
     # Initial pose guesses: zero, the last pose (the paper); constant_velocity, the last motion
     # repeated, then the last pose; odometry, the last tracked frame's pose moved by depth-to-depth
