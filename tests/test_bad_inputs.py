@@ -198,11 +198,17 @@ def index_not_utf8(env: Env):
     return [str(write_config(env.tmp / "tum.yaml", "tum", root))], "depth.txt: not UTF-8 text"
 
 
-def resume_changes_data(env: Env):
+def _unfinished_run(env: Env) -> Path:
+    """A run folder marked unfinished, so that --resume accepts it."""
     run = env.tmp / "first_run"
     assert main([str(env.cfg), "--output", str(run)]) == 0
     metrics = run / "metrics.json"
     metrics.write_text(metrics.read_text().replace('"complete": true', '"complete": false'))
+    return run
+
+
+def resume_changes_data(env: Env):
+    run = _unfinished_run(env)
     argv = ["--resume", str(run), "--set", "data.stride=2", "--set", "mapping.iters=3"]
     return argv, "--resume cannot change data.stride (saved: 1, given: 2)"
 
@@ -247,10 +253,7 @@ def live_camera_in_two_processes(env: Env):
 
 
 def live_camera_resumed(env: Env):
-    run = env.tmp / "first_run"
-    assert main([str(env.cfg), "--output", str(run)]) == 0
-    metrics = run / "metrics.json"
-    metrics.write_text(metrics.read_text().replace('"complete": true', '"complete": false'))
+    run = _unfinished_run(env)
     argv = ["--resume", str(run), "--set", "data.dataset=realsense", "--set", "data.root=live"]
     return argv, "a live camera's run cannot be continued"
 

@@ -41,10 +41,13 @@ def test_a_slow_reader_gets_the_newest_items_and_the_rest_are_counted():
     assert 5 < len(taken) < 100
 
 
-def test_a_fast_reader_drops_nothing():
-    feed = LiveFeed(_paced(20, 0.005), timeout_s=5.0)
+def test_a_fast_reader_drops_nothing_and_close_stops_the_count():
+    feed = LiveFeed(_paced(1000, 0.005), timeout_s=5.0)
     taken = [feed.take() for _ in range(20)]
     assert taken == list(range(20)) and feed.stats()["dropped"] == 0
+    feed.close()
+    time.sleep(0.1)
+    assert feed.stats()["received"] <= 21
 
 
 def test_a_failing_or_silent_stream_ends_the_feed_with_the_reason():
@@ -133,5 +136,7 @@ def test_ctrl_c_ends_a_live_run_complete_with_the_dropped_frames_counted(
     assert metrics["frames"] == 4  # frames 0-3: the one in progress is finished
     live = metrics["live"]
     assert live["taken"] == 4 and live["dropped"] > 10
+    # counting stopped with the input: the refinement and outputs took long enough for hundreds more
+    assert live["received"] <= live["taken"] + live["dropped"] + 1
     assert json.loads((tmp_path / "metrics.json").read_text())["live"] == live
     assert (tmp_path / "mesh.ply").stat().st_size > 0

@@ -47,14 +47,14 @@ class LiveFeed(Generic[T]):
     def _read(self) -> None:
         try:
             for item in self._stream:
+                if self._closing.is_set():  # what comes after close() is not counted
+                    break
                 with self._cond:
                     if self._received > self._last_taken:
                         self._dropped += 1  # the buffered item was never taken
                     self._latest = item
                     self._received += 1
                     self._cond.notify_all()
-                if self._closing.is_set():
-                    break
         except BaseException as e:  # handed to the reader, at its next take()
             self._error = e
         finally:
@@ -88,5 +88,5 @@ class LiveFeed(Generic[T]):
             return {"received": self._received, "taken": self._taken, "dropped": self._dropped}
 
     def close(self) -> None:
-        """Stop reading (the reading thread closes the stream after its current item)."""
+        """Stop reading and counting (the reading thread closes the stream at its next item)."""
         self._closing.set()

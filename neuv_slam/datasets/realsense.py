@@ -212,6 +212,8 @@ class RealSenseDataset(RGBDDataset):
                             f"RealSense {self.cfg.root!r} stopped after {len(self._cache)} "
                             f"frames: {e}"
                         ) from e
+                if len(self._cache) == self.cfg.max_frames:
+                    self._feed.close()  # the run has its frames: the rest are not dropped ones
                 return self._cache[raw_i]
         with self._lock:
             if self._cursor is None or raw_i < self._next - 1:

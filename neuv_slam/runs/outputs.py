@@ -141,6 +141,28 @@ def _tracking_blocks(system: SlamSystem, n: int) -> dict:
     }
 
 
+def _input_blocks(dataset: RGBDDataset, cfg: Config, same_volume: dict | None) -> dict:
+    """metrics.json's "live" (a live camera's frame counts) and "same_volume" blocks."""
+    out: dict = {}
+    live = dataset.live_stats()
+    if live is not None:
+        out["live"] = {
+            **live,
+            "protocol": "received: framesets the camera delivered during the run; taken: those "
+            "processed (one per frame, each the newest); dropped: those replaced by a newer one "
+            "while the run was busy",
+        }
+    if same_volume is not None:
+        out["same_volume"] = same_volume
+    elif cfg.eval.same_volume_every > 0:
+        out["same_volume"] = {
+            "psnr": None,
+            "protocol": f"not measured: slam.mode={cfg.slam.mode} renders no frames during the "
+            "run (only the sequential mode does)",
+        }
+    return out
+
+
 def write_run_outputs(
     system: SlamSystem,
     dataset: RGBDDataset,
@@ -188,22 +210,7 @@ def write_run_outputs(
         metrics["ate_online"]["protocol"] += (
             "; each frame's pose as tracked online (traj_online.tum)"
         )
-    live = dataset.live_stats()
-    if live is not None:
-        metrics["live"] = {
-            **live,
-            "protocol": "received: framesets the camera delivered during the run; taken: those "
-            "processed (one per frame, each the newest); dropped: those replaced by a newer one "
-            "while the run was busy",
-        }
-    if same_volume is not None:
-        metrics["same_volume"] = same_volume
-    elif cfg.eval.same_volume_every > 0:
-        metrics["same_volume"] = {
-            "psnr": None,
-            "protocol": f"not measured: slam.mode={cfg.slam.mode} renders no frames during the "
-            "run (only the sequential mode does)",
-        }
+    metrics.update(_input_blocks(dataset, cfg, same_volume))
     metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
     metrics["stopped"] = stopped
     metrics["complete"] = complete

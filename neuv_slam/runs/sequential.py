@@ -108,6 +108,7 @@ def _process_frames(
         for i in range(start, len(dataset)):
             if stop.set and dataset.live:  # the end of a live camera's input, not of the run
                 log.info("%s: the live input ends after %d frames", stop.signal_name, i)
+                dataset.close()
                 stop.clear()
                 return None
             if stop.set:

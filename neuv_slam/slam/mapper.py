@@ -151,9 +151,7 @@ class Mapper:
         self.gen = torch.Generator().manual_seed(seed + 1)
         self.keyframes: list[Keyframe] = []
         self.frames_since_kf = 0
-        # Frames integrated and mapped so far; None after loading a checkpoint from before it was
-        # kept (the refinement is then not bounded by it).
-        self.mapped_frames: int | None = 0
+        self.mapped_frames: int | None = 0  # None: a checkpoint from before it was counted
         self.iter_ms: list[float] = []
         self.optimizers = field_optimizers(self.nmap.field, self.cfg)
         self._paused: dict | None = None  # a refinement stopped midway (refine_keyframes)
@@ -333,15 +331,8 @@ class Mapper:
     def refinement_steps(self) -> int:
         """The global refinement's length: `mapping.final_iters` at most, no more than draw each
         kept keyframe pixel `mapping.final_visits` times on average (each step draws
-        `mapping.rays` rays over all keyframes), so that its cost follows the keyframes' pixels,
-        and no more than `mapping.final_share` x `mapping.iters` per mapped frame, so that it
-        never outlasts the run's own mapping by much.
-
-        The full sequences of the paper keep their cap (Replica's 2000 frames, TUM's and ScanNet's
-        hundreds); the built-in scene's 120 frames at 320x240 and the TUM excerpt's 144 too
-        (1800 and 2160 steps by the share, 1710 and 4560 by the visits, cap 1500). A 3-frame run
-        gets 45 steps instead of 570, the Replica excerpt's 20 frames 300 instead of 3000.
-        """
+        `mapping.rays` rays over all keyframes), and no more than `mapping.final_share` x
+        `mapping.iters` per mapped frame (README, "Configs"; a 3-frame run gets 45 steps)."""
         steps = self.cfg.final_iters
         if self.cfg.final_visits > 0:
             kept = sum(kf.u.numel() for kf in self.keyframes)
