@@ -125,6 +125,7 @@ def _optimisation(cfg: Config) -> None:
     check(0 < t.lr_final <= 1, "tracking.lr_final", "in (0, 1]", t.lr_final)
     check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
     check(t.damping >= 0, "tracking.damping", ">= 0", t.damping)
+    check(0 <= t.stall_tol < 1, "tracking.stall_tol", "in [0, 1) (0 = off)", t.stall_tol)
     check(
         t.lost_loss_factor >= 0, "tracking.lost_loss_factor", ">= 0 (0 = off)", t.lost_loss_factor
     )

@@ -159,6 +159,10 @@ class TrackingConfig:
     # stop when an iteration moves the pose by less than this in every se(3) coordinate
     # (metres of translation, radians of rotation)
     early_stop: float = 1e-5
+    # gauss_newton: also stop at a kept step that lowers the loss by less than this fraction (0 =
+    # off). 1e-3 on the fast preset: 7-8 iterations instead of 10 at the same ATE on slow motion,
+    # but worse under fast motion (docs/results.md, "2026-12-17 (evening)"), so off by default.
+    stall_tol: float = 0.0
     # Loss of tracking (slam.guard): a frame is implausible when its final loss and its median
     # depth residual exceed these many times their running medians (0 = off), when fewer than
     # min_hits of its rays hit the map, or when it is more than max_step_m / max_step_deg from

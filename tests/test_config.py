@@ -185,6 +185,7 @@ def test_wrong_type_from_set_names_override(tmp_path):
         ("tracking.beta1=1.0", "tracking.beta1"),
         ("tracking.lr_final=0", "tracking.lr_final"),
         ("tracking.damping=-1", "tracking.damping"),
+        ("tracking.stall_tol=-0.1", "tracking.stall_tol"),
         ("tracking.method=newton", "tracking.method"),
         ("map.max_new_voxels=-1", "map.max_new_voxels"),
         ("loss.depth_noise_power=-1", "loss.depth_noise_power"),

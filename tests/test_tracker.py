@@ -22,7 +22,7 @@ from neuv_slam.datasets import make_dataset
 from neuv_slam.geometry import pose_distance, se3_exp, so3_exp
 from neuv_slam.slam.rays import make_rays, sample_pixels
 from neuv_slam.slam.system import SlamSystem
-from neuv_slam.slam.tracker import Tracker, motion_model, predict_pose
+from neuv_slam.slam.tracker import Tracker, _stalled, motion_model, predict_pose
 
 MAPPED = (2, 4)
 TRACKED = 3
@@ -139,6 +139,32 @@ def test_early_stop(fitted):
     tracker = Tracker(dataclasses.replace(cfg, early_stop=1.0), system.cfg.loss, seed=0)
     res = tracker.track(system.nmap, frame, frame.c2w_gt)
     assert res.iters == 1
+
+
+def test_the_stall_rule_stops_on_a_kept_step_of_little_gain():
+    assert _stalled([1.0, 0.95], 0.1) and not _stalled([1.0, 0.8], 0.1)
+    assert not _stalled([1.0, 1.0], 0.1)  # a step undone: more damping, not convergence
+    assert not _stalled([1.0], 0.1) and not _stalled([1.0, 0.95], 0.0)
+
+
+def test_gauss_newton_stops_once_the_loss_stalls(fitted):
+    """tracking.stall_tol: the run stops at the first kept step that gains less than that
+    fraction, as the same run with that many iterations would end."""
+    system, frame = fitted
+    cfg = dataclasses.replace(system.cfg.tracking, method="gauss_newton", iters=15, early_stop=0.0)
+    start = frame.c2w_gt @ perturbation(1.0)
+
+    def track(**kw):
+        return Tracker(dataclasses.replace(cfg, **kw), system.cfg.loss, seed=0).track(
+            system.nmap, frame, start
+        )
+
+    stalled = track(stall_tol=0.02)
+    assert 2 <= stalled.iters < 15
+    prefix = track(iters=stalled.iters)
+    assert prefix.loss == stalled.loss and torch.equal(prefix.c2w, stalled.c2w)
+    before = track(iters=stalled.iters - 1).loss
+    assert 0 < before - stalled.loss < 0.02 * before
 
 
 def test_pose_off_the_map_is_skipped_at_its_start(fitted):

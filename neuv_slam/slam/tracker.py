@@ -63,6 +63,16 @@ class _Best:
         )
 
 
+def _stalled(best_losses: list[float], tol: float) -> bool:
+    """Whether the last iteration's step was kept and lowered the best loss by less than tol of
+    it: converged. A step undone (the best loss unchanged) says the damping was too low, not that
+    the minimum is reached."""
+    if tol <= 0 or len(best_losses) < 2:
+        return False
+    gain = best_losses[-2] - best_losses[-1]
+    return 0 < gain < tol * best_losses[-2]
+
+
 def motion_model(cfg: TrackingConfig) -> str:
     """tracking.motion with "auto" resolved: the paper's tracker starts from the last pose, Gauss-
     Newton from frame-to-frame odometry (and the last pose)."""
@@ -175,6 +185,7 @@ class Tracker:
         best = _Best(c2w0.clone())
         damping, step, c2w = cfg.damping, None, c2w0
         iter_ms: list[float] = []
+        best_losses: list[float] = []  # after each iteration
         it = 0
         for it in range(1, cfg.iters + 1):
             t0 = time.perf_counter()
@@ -202,7 +213,8 @@ class Tracker:
             delta = lm_step(*step, damping)
             c2w = retract_pose(best.c2w, delta, pivot)
             iter_ms.append((time.perf_counter() - t0) * 1000)
-            if delta.abs().max() < cfg.early_stop:
+            best_losses.append(best.loss)
+            if delta.abs().max() < cfg.early_stop or _stalled(best_losses, cfg.stall_tol):
                 break
         return best.result(it, iter_ms, c2w0)
 
