@@ -126,8 +126,9 @@ class HashMV:
         coords = self.vertex_coords
         if coords.shape[0] == 0:
             return None
-        size = self.voxel_size / 2
-        return coords.min(dim=0).values * size, coords.max(dim=0).values * size
+        return coords.min(dim=0).values * self.dense_size, coords.max(
+            dim=0
+        ).values * self.dense_size
 
     # -- keys ------------------------------------------------------------------------------------------
     def _scaled(self, points: torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:

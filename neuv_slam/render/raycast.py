@@ -80,8 +80,9 @@ def clip_to_box(
 
     rays_o: (R, 3) world metres; rays_d: (R, 3) directions, world; near, far: (R,) metres along the
     ray; lo, hi: (3,) world metres, the box's corners. Returns (near, far) (R,); a ray that misses
-    the box (or whose [near, far] lies outside it) gets far = near = its near (no segment). An axis the ray runs parallel to constrains nothing when
-    the origin lies within the box's extent on it, and excludes the ray otherwise.
+    the box (or whose [near, far] lies outside it) gets far = near = its near (no segment). An
+    axis the ray runs parallel to constrains nothing when the origin lies within the box's extent
+    on it, and excludes the ray otherwise.
     """
     with torch.no_grad():
         o, d = rays_o.detach(), rays_d.detach()

@@ -141,7 +141,7 @@ def _tracking_blocks(system: SlamSystem, n: int) -> dict:
     }
 
 
-def _input_blocks(dataset: RGBDDataset, cfg: Config, same_volume: dict | None) -> dict:
+def _optional_blocks(dataset: RGBDDataset, cfg: Config, same_volume: dict | None) -> dict:
     """metrics.json's "live" (a live camera's frame counts) and "same_volume" blocks."""
     out: dict = {}
     live = dataset.live_stats()
@@ -210,7 +210,7 @@ def write_run_outputs(
         metrics["ate_online"]["protocol"] += (
             "; each frame's pose as tracked online (traj_online.tum)"
         )
-    metrics.update(_input_blocks(dataset, cfg, same_volume))
+    metrics.update(_optional_blocks(dataset, cfg, same_volume))
     metrics["render_psnr_preview"] = _render_views(system.nmap, dataset, system.traj, cfg, out_dir)
     metrics["stopped"] = stopped
     metrics["complete"] = complete
