@@ -59,6 +59,9 @@ tracking:
   outlier_factor: 10.0
   early_stop: 1.0e-5
   stall_tol: 0.0          # gauss_newton: stop at a kept step gaining less (config.py)
+  resample_m: 0.0         # gauss_newton: samples drawn anew after this move (config.py)
+  sdf_iters: 0            # point-to-SDF steps before rendering (config.py)
+  sdf_points: 4096
 
 mapping:
   iters: 15

@@ -126,6 +126,11 @@ def _optimisation(cfg: Config) -> None:
     check(0 <= t.beta1 < 1, "tracking.beta1", "in [0, 1)", t.beta1)
     check(t.damping >= 0, "tracking.damping", ">= 0", t.damping)
     check(0 <= t.stall_tol < 1, "tracking.stall_tol", "in [0, 1) (0 = off)", t.stall_tol)
+    check(t.sdf_iters >= 0, "tracking.sdf_iters", ">= 0 (0 = off)", t.sdf_iters)
+    check(t.sdf_points >= 1, "tracking.sdf_points", ">= 1", t.sdf_points)
+    check(
+        t.resample_m >= 0, "tracking.resample_m", ">= 0 metres (0 = every iteration)", t.resample_m
+    )
     check(
         t.lost_loss_factor >= 0, "tracking.lost_loss_factor", ">= 0 (0 = off)", t.lost_loss_factor
     )

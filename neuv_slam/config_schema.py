@@ -163,6 +163,15 @@ class TrackingConfig:
     # off). 1e-3 on the fast preset: 7-8 iterations instead of 10 at the same ATE on slow motion,
     # but worse under fast motion (docs/results.md, "2026-12-17 (evening)"), so off by default.
     stall_tol: float = 0.0
+    # gauss_newton: the rays' samples are drawn anew (render.sampling.sample_rays) only once the
+    # pose is this far (metres: translation + rotation x median depth) from where they were
+    # drawn; until then they move with the camera (relocate_samples), which costs a fraction of
+    # drawing them. 0 = drawn at every iteration.
+    resample_m: float = 0.0
+    # Point-to-SDF Gauss-Newton steps (slam.sdf_align) on sdf_points of the frame's depth pixels
+    # before the rendering iterations, kept when they lower the tracking loss; 0 = off (the paper).
+    sdf_iters: int = 0
+    sdf_points: int = 4096
     # Loss of tracking (slam.guard): a frame is implausible when its final loss and its median
     # depth residual exceed these many times their running medians (0 = off), when fewer than
     # min_hits of its rays hit the map, or when it is more than max_step_m / max_step_deg from

@@ -8,7 +8,7 @@ import torch
 
 from neuv_slam.map import HashMV
 from neuv_slam.render.raycast import lattice_segments
-from neuv_slam.render.sampling import ray_intervals, sample_rays
+from neuv_slam.render.sampling import ray_intervals, relocate_samples, sample_rays
 
 F64 = torch.float64
 
@@ -284,3 +284,66 @@ def test_empty_batches():
     for args in ((o, d, 0 * one, one), (o[:0], d[:0], one[:0], one[:0])):
         s = sample_rays(m, *args)
         assert s.ray_index.numel() == 0 and s.t.shape[0] == 0 and s.points.shape[-1] == 3
+
+
+def _moved_rays(o, d, degrees, shift):
+    """The rays (o, d) after a rigid move: a rotation of `degrees` about a skew axis through the
+    origin, then a translation by `shift` (3,) metres."""
+    axis = torch.tensor([1.0, -2.0, 0.5], dtype=F64)
+    k = axis / axis.norm()
+    a = math.radians(degrees)
+    skew = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=F64)
+    rot = torch.eye(3, dtype=F64) + math.sin(a) * skew + (1 - math.cos(a)) * skew @ skew
+    return o @ rot.T + torch.as_tensor(shift, dtype=F64), d @ rot.T
+
+
+def test_relocated_samples_equal_a_per_sample_loop():
+    """Moved rays keep each sample's depth; its owner is that of its new point, and samples (then
+    rays) that leave the map are dropped, the rest packed in order with their delta."""
+    m = _random_map(0)
+    o, d, near, far = _rays(60, seed=3)
+    s = sample_rays(m, o, d, near, far, step_size=0.1, max_samples=96)
+    o2, d2 = _moved_rays(o, d, 4.0, [0.03, -0.05, 0.02])
+    moved = relocate_samples(m, s, o2, d2)
+    expected, dropped = [], 0
+    for i, r in enumerate(s.ray_index.tolist()):
+        n = int(s.valid[i].sum())
+        t, delta = s.t[i, :n], s.delta[i, :n]
+        level, vid = zip(*(m.locate((o2[r] + ti * d2[r])[None]) for ti in t), strict=True)
+        level, vid = torch.cat(level), torch.cat(vid)
+        keep = level >= 0
+        dropped += int((~keep).sum())
+        if keep.any():
+            expected.append((r, t[keep], level[keep], vid[keep], delta[keep]))
+    assert dropped > 0 and len(expected) > 10  # the move takes some samples off the map
+    assert moved.ray_index.tolist() == [e[0] for e in expected]
+    for i, (r, t, level, vid, delta) in enumerate(expected):
+        n = t.shape[0]
+        assert bool(moved.valid[i, :n].all()) and not bool(moved.valid[i, n:].any())
+        assert torch.equal(moved.t[i, :n], t) and bool((moved.t[i, n:] == t[-1]).all())
+        assert torch.equal(moved.level[i, :n], level) and bool((moved.level[i, n:] == -1).all())
+        assert torch.equal(moved.voxel_id[i, :n], vid)
+        assert torch.equal(moved.delta[i, :n], delta) and bool((moved.delta[i, n:] == 0).all())
+        torch.testing.assert_close(moved.points[i, :n], o2[r] + t[:, None] * d2[r])
+
+
+def test_relocating_unmoved_rays_gives_the_same_samples():
+    m = _random_map(1)
+    o, d, near, far = _rays(50, seed=4)
+    s = sample_rays(m, o, d, near, far, step_size=0.1, max_samples=96)
+    same = relocate_samples(m, s, o, d)
+    for name in ("t", "valid", "level", "voxel_id", "ray_index", "delta", "points"):
+        assert torch.equal(getattr(same, name), getattr(s, name)), name
+
+
+def test_relocated_points_carry_gradients_to_the_rays():
+    m = _random_map(0)
+    o, d, near, far = _rays(30, seed=5)
+    s = sample_rays(m, o, d, near, far)
+    o2 = o.clone().requires_grad_(True)
+    moved = relocate_samples(m, s, o2, d)
+    moved.points[moved.valid].sum().backward()
+    counts = torch.zeros(o.shape[0], dtype=F64).index_add_(
+        0, moved.ray_index, moved.valid.sum(dim=1).to(F64)
+    )
+    torch.testing.assert_close(o2.grad, counts[:, None].expand(-1, 3))

@@ -87,12 +87,16 @@ def random_offset(gen: torch.Generator, metres: float, degrees: float) -> torch.
 
 
 @pytest.mark.slow
-def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted):
+@pytest.mark.parametrize("resample_m", [0.0, 1.0])
+def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted, resample_m):
     """Levenberg-Marquardt from 2 cm / 2 degrees in six random directions: within 5 mm and 0.3
     degrees in 15 iterations, where the paper's Adam at its defaults (30 iterations) converges from
-    2 of 12 such starts (docs/results.md, "Gauss-Newton tracking")."""
+    2 of 12 such starts (docs/results.md, "Gauss-Newton tracking"); also with the start's samples
+    moved with the camera all the way (tracking.resample_m: 1 m)."""
     system, frame = fitted
-    cfg = dataclasses.replace(system.cfg.tracking, method="gauss_newton", iters=15)
+    cfg = dataclasses.replace(
+        system.cfg.tracking, method="gauss_newton", iters=15, resample_m=resample_m
+    )
     gen = torch.Generator().manual_seed(0)
     for _ in range(6):
         start = frame.c2w_gt @ random_offset(gen, 0.02, 2.0)
@@ -101,21 +105,39 @@ def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted):
         assert float(dt) < 0.005 and math.degrees(float(dr)) < 0.3, (float(dt), float(dr))
 
 
-def _loss_at(system, frame, c2w, u, v) -> float:
+def _loss_at(system, frame, c2w, u, v, moved_from=None) -> float:
+    """The tracking loss at pose c2w on pixels (u, v); with moved_from (4, 4), on the samples
+    drawn at that pose and moved with the camera."""
+    moved = None
+    if moved_from is not None:
+        moved = system.nmap.render(*_train_rays(system, frame, moved_from, u, v)).samples
     loss, _, _ = system.nmap.ray_loss(
         make_rays(frame, u, v, c2w),
         system.cfg.loss,
         outlier_factor=system.cfg.tracking.outlier_factor,
+        moved=moved,
     )
     return float(loss.detach())
 
 
-@pytest.mark.parametrize("method", ["paper", "gauss_newton"])
-def test_result_is_lowest_loss_pose_and_map_stays_frozen(fitted, method):
-    """The returned loss is the loss of the returned pose on the frame's ray set, it is no worse
-    than the start's, and tracking leaves the map's parameters untouched and trainable."""
+def _train_rays(system, frame, c2w, u, v):
+    """rays_o, rays_d, far, jitter, near as NeuralMap.ray_loss renders them."""
+    rays = make_rays(frame, u, v, c2w)
+    nmap = system.nmap
+    return rays.rays_o, rays.rays_d, nmap.train_far(rays.t_gt), None, nmap.train_near(rays.t_gt)
+
+
+@pytest.mark.parametrize(
+    ("method", "resample_m"), [("paper", 0.0), ("gauss_newton", 0.0), ("gauss_newton", 1.0)]
+)
+def test_result_is_lowest_loss_pose_and_map_stays_frozen(fitted, method, resample_m):
+    """The returned loss is the loss of the returned pose on the frame's ray set (without
+    tracking.resample_m, on the start's samples moved with the camera), it is no worse than the
+    start's, and tracking leaves the map's parameters untouched and trainable."""
     system, frame = fitted
-    cfg = dataclasses.replace(system.cfg.tracking, method=method, early_stop=0.0)
+    cfg = dataclasses.replace(
+        system.cfg.tracking, method=method, early_stop=0.0, resample_m=resample_m
+    )
     tracker = Tracker(dataclasses.replace(cfg, iters=8), system.cfg.loss, seed=5)
     before = {k: v.clone() for k, v in system.nmap.field.state_dict().items()}
     gen_state = tracker.gen.get_state()
@@ -125,7 +147,8 @@ def test_result_is_lowest_loss_pose_and_map_stays_frozen(fitted, method):
     gen = torch.Generator()
     gen.set_state(gen_state)
     u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, gen)
-    assert _loss_at(system, frame, res.c2w, u, v) == pytest.approx(res.loss, rel=1e-5)
+    moved_from = None if resample_m == 0 else start
+    assert _loss_at(system, frame, res.c2w, u, v, moved_from) == pytest.approx(res.loss, rel=1e-5)
     assert res.loss < _loss_at(system, frame, start, u, v)
     assert res.iters == 8 and len(res.iter_ms) == 8
     for k, v in system.nmap.field.state_dict().items():
@@ -207,3 +230,57 @@ def test_motion_model_auto_is_the_methods_own():
     assert motion_model(TrackingConfig(method="paper")) == "zero"  # the paper's tracker
     assert motion_model(TrackingConfig(method="paper", motion="odometry")) == "odometry"
     assert motion_model(TrackingConfig(motion="constant_velocity")) == "constant_velocity"
+
+
+def test_samples_are_drawn_anew_once_the_pose_moved_resample_m(fitted, monkeypatch):
+    """tracking.resample_m: samples are drawn at the start and again only at iterations whose pose
+    is more than that far from where they were last drawn; in between they are moved."""
+    import neuv_slam.slam.neural_map as neural_map
+
+    system, frame = fitted
+    draws, moves = [], []
+    real_draw, real_move = neural_map.sample_rays, neural_map.relocate_samples
+    monkeypatch.setattr(
+        neural_map, "sample_rays", lambda *a, **k: draws.append(1) or real_draw(*a, **k)
+    )
+    monkeypatch.setattr(
+        neural_map, "relocate_samples", lambda *a, **k: moves.append(1) or real_move(*a, **k)
+    )
+    start = frame.c2w_gt @ perturbation(1.0)
+    counts = {}
+    for resample_m in (0.0, 0.01, 1.0):
+        cfg = dataclasses.replace(
+            system.cfg.tracking,
+            method="gauss_newton",
+            iters=8,
+            early_stop=0.0,
+            resample_m=resample_m,
+        )
+        draws.clear()
+        moves.clear()
+        Tracker(cfg, system.cfg.loss, seed=0).track(system.nmap, frame, start)
+        counts[resample_m] = (len(draws), len(moves))
+    assert counts[0.0] == (8, 0) and counts[1.0] == (1, 7)
+    assert 1 < counts[0.01][0] < 8 and sum(counts[0.01]) == 8
+
+
+def test_the_sdf_stage_start_is_kept_only_when_it_lowers_the_loss(fitted, monkeypatch):
+    """tracking.sdf_iters: the rendering stage starts from the aligned pose when its tracking loss
+    is lower than the guess's, else from the guess; the result names the guess as its start."""
+    import neuv_slam.slam.tracker as tracker_module
+
+    system, frame = fitted
+    guess = frame.c2w_gt @ perturbation(1.0)
+    cfg = dataclasses.replace(system.cfg.tracking, method="gauss_newton", iters=1, sdf_iters=3)
+
+    def track(aligned, **kw):
+        monkeypatch.setattr(tracker_module, "align_to_sdf", lambda *a, **k: aligned)
+        c = dataclasses.replace(cfg, **kw)
+        return Tracker(c, system.cfg.loss, seed=0).track(system.nmap, frame, guess)
+
+    good = track(frame.c2w_gt)  # one iteration: the result is its start
+    assert torch.equal(good.c2w, frame.c2w_gt) and torch.equal(good.start, guess)
+    off = se3_exp(torch.tensor([0.0, 0.3, 0.0, 0.0, 0.0, 0.0])) @ frame.c2w_gt
+    bad = track(off)
+    assert torch.equal(bad.c2w, guess) and torch.equal(bad.start, guess)
+    assert torch.equal(bad.c2w, track(off, sdf_iters=0).c2w)

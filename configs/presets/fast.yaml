@@ -1,12 +1,18 @@
-# Speed preset for CPU (--preset fast): fewer rays and iterations, mapping every 2nd frame, training rays
-# sampled only near the observed surface. Measured figures: README "Presets".
+# Speed preset for CPU (--preset fast): fewer rays and iterations, training rays sampled only near
+# the observed surface, and a cheap point-to-SDF first stage of tracking. Measured figures: README
+# "Presets".
 tracking:
-  iters: 10
+  # 8 point-to-SDF steps (slam.sdf_align), then 5 rendering iterations instead of 10: the same time
+  # as 10 rendering iterations with mapping every 2nd frame (the preset until 2026-12-17), and the
+  # time saved pays for mapping every frame; better on 5 of 6 sequences, most under fast motion
+  # (docs/results.md, "2026-12-17 (night)").
+  iters: 5
   rays: 512
+  sdf_iters: 8
 mapping:
   iters: 5
-  rays: 1024
-  every: 2
+  rays: 512
+  every: 1
   first_iters: 100
   final_iters: 0     # no global refinement at the end (base: 1500); the trajectory does not change
   # Keyframe poses are not refined in the mapping windows: with this few iterations it made every

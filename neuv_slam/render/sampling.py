@@ -37,7 +37,14 @@ from neuv_slam.render.raycast import (
     split_segments,
 )
 
-__all__ = ["RayIntervals", "RaySamples", "VoxelLookup", "ray_intervals", "sample_rays"]
+__all__ = [
+    "RayIntervals",
+    "RaySamples",
+    "VoxelLookup",
+    "ray_intervals",
+    "relocate_samples",
+    "sample_rays",
+]
 
 
 class VoxelLookup(Protocol):
@@ -48,6 +55,8 @@ class VoxelLookup(Protocol):
     def lookup_voxels(self, level: int, keys: torch.Tensor) -> torch.Tensor: ...
 
     def coarse_occupied(self, sparse_cell_keys: torch.Tensor) -> torch.Tensor: ...
+
+    def locate(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass
@@ -309,3 +318,47 @@ def sample_rays(
         vid = torch.where(valid, g["voxel_id"], -1)
     points = rays_o[keep, None, :] + t[..., None] * rays_d[keep, None, :]
     return RaySamples(t, valid, level, vid, points, keep, delta)
+
+
+def relocate_samples(
+    hmv: VoxelLookup, samples: RaySamples, rays_o: torch.Tensor, rays_d: torch.Tensor
+) -> RaySamples:
+    """The same samples, at the same depths along the same pixels' rays, for moved rays.
+
+    samples: ``sample_rays``' result for a batch of rays; rays_o, rays_d: (R, 3) world metres and
+    unit directions of that batch after a rigid move (the camera's new pose). Each sample's owner is
+    the voxel holding its new point (``locate``); samples that leave the map are dropped (the others
+    packed to the front, their delta kept), and so are rays left without any.
+
+    Tracking samples a frame's rays once, at the start pose, and moves the samples with the camera:
+    the loss is then a continuous function of the pose, where samples drawn anew from the world grid
+    jump from one grid depth to the next as the rays move.
+    """
+    with torch.no_grad():
+        kept, valid, t = samples.ray_index, samples.valid, samples.t
+        o, d = rays_o.detach()[kept], rays_d.detach()[kept]
+        level = torch.full_like(samples.level, -1)
+        vid = torch.full_like(samples.voxel_id, -1)
+        points = o[:, None, :] + t[..., None] * d[:, None, :]
+        lv, iv = hmv.locate(points[valid])
+        level[valid], vid[valid] = lv.to(level.device), iv.to(vid.device)
+        index, packed = pack_valid(level >= 0)
+        rows = torch.nonzero(packed.any(dim=1)).squeeze(1)
+        index, packed = index[rows], packed[rows]
+        g = {
+            name: _gather(x[rows], index)
+            for name, x in (("t", t), ("level", level), ("voxel_id", vid), ("delta", samples.delta))
+        }
+        last = packed.sum(dim=1, keepdim=True) - 1
+        t = torch.where(packed, g["t"], torch.gather(g["t"], 1, last))
+        kept = kept[rows]
+    points = rays_o[kept, None, :] + t[..., None] * rays_d[kept, None, :]
+    return RaySamples(
+        t,
+        packed,
+        torch.where(packed, g["level"], -1),
+        torch.where(packed, g["voxel_id"], -1),
+        points,
+        kept,
+        torch.where(packed, g["delta"], torch.zeros_like(t)),
+    )

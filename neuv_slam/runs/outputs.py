@@ -114,11 +114,13 @@ def _timing(system: SlamSystem, wall_s: float) -> dict:
         "mapping_ms_per_iter": float(np.mean(system.mapper.iter_ms))
         if system.mapper.iter_ms
         else None,
+        "tracking_sdf_ms_per_frame": float(np.mean(system.align_ms)) if system.align_ms else None,
         "wall_s": wall_s,
         "fps": n / wall_s if wall_s > 0 else None,
         "protocol": "fps = processed frames / wall-clock seconds of the whole run "
         "(loading, tracking, mapping; outputs excluded); per-iteration times are means of "
-        "perf_counter (CPU) around one optimiser iteration",
+        "perf_counter (CPU) around one optimiser iteration; tracking_sdf_ms_per_frame: the "
+        "point-to-SDF stage before them (tracking.sdf_iters), per frame, None without one",
     }
 
 

@@ -44,7 +44,8 @@ class Link:
     """What the children share with the parent and with each other."""
 
     events: Any  # child -> parent: ("tracked" | "mapped" | "result" | "error", ...)
-    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms", "skipped", "retries"}
+    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms", "skipped", "retries",
+    # "align_ms"}
     maps: Any  # mapper -> tracker: map snapshots {"version", "upto", "nmap", ...}
     progress: Any  # mp.Array("q", 2): (last frame the mapper finished, map version after it)
     stop: Any  # Ctrl-C: finish the current frame, hand over the state
@@ -169,7 +170,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
         system.advance(res.c2w)
         pose = res.c2w.cpu().numpy()
         msg = {"index": i, "c2w": pose, "iter_ms": res.iter_ms, "skipped": res.skipped}
-        link.track.put({**msg, "retries": res.retries})
+        link.track.put({**msg, "retries": res.retries, "align_ms": res.align_ms})
         hmv = system.nmap.hmv
         info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
         link.events.put(("tracked", {**info, "sync_ms": view.sync_ms}))
@@ -253,7 +254,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         mapped = system.mapping_due and msg["skipped"] is None
         if mapped:
             c2w = system.map(system.to_device(frame), c2w)
-        system.record(frame, c2w, msg["iter_ms"], msg["skipped"], msg["retries"])
+        system.record(frame, c2w, msg["iter_ms"], msg["skipped"], msg["retries"], msg["align_ms"])
         upto = i
         if mapped:  # before the progress, so the version the tracker waits for is on its way
             versions.publish(upto)

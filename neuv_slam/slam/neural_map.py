@@ -18,7 +18,7 @@ from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, ray_losses, total_loss
 from neuv_slam.render.raycast import clip_to_box
-from neuv_slam.render.sampling import RaySamples, sample_rays
+from neuv_slam.render.sampling import RaySamples, relocate_samples, sample_rays
 from neuv_slam.render.volume import RenderOut, render_samples
 from neuv_slam.slam.rays import FrameData, RayBatch
 
@@ -154,26 +154,33 @@ class NeuralMap:
         far: torch.Tensor,
         jitter: torch.Generator | None = None,
         near: torch.Tensor | None = None,
+        moved: RaySamples | None = None,
     ) -> RayRender:
         """Render rays: rays_o, rays_d (R, 3) world, unit; near, far: (R,) metres along the ray
         (near defaults to the camera).
 
         Sampling runs without gradients; the field and the compositing are
         render.volume.render_samples, through which gradients reach the field and the pose.
+        moved: the samples of this very batch of pixels at another pose, to be moved with the rays
+        (render.sampling.relocate_samples) instead of drawn anew; near, far and jitter are then
+        those samples'.
         """
         cfg = self.render_cfg
         near = torch.zeros_like(far) if near is None else near
         with torch.no_grad():
-            samples = sample_rays(
-                self.hmv,
-                rays_o.detach(),
-                rays_d.detach(),
-                near,
-                far,
-                step_size=cfg.step_size,
-                max_samples=cfg.max_samples,
-                jitter=jitter,
-            )
+            if moved is not None:
+                samples = relocate_samples(self.hmv, moved, rays_o, rays_d)
+            else:
+                samples = sample_rays(
+                    self.hmv,
+                    rays_o.detach(),
+                    rays_d.detach(),
+                    near,
+                    far,
+                    step_size=cfg.step_size,
+                    max_samples=cfg.max_samples,
+                    jitter=jitter,
+                )
         band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
         out, sdf = render_samples(self.hmv, self.field, samples, rays_o, rays_d, sharp, band)
@@ -197,6 +204,7 @@ class NeuralMap:
         outlier_factor: float = 0.0,
         color_norm: str = "l1",
         per_ray: bool = False,
+        moved: RaySamples | None = None,
     ) -> tuple[torch.Tensor, dict, RayRender]:
         """The rendering loss of a ray batch (all rays must have valid observed depth).
 
@@ -206,10 +214,10 @@ class NeuralMap:
         Returns the scalar loss, its parts (with outlier_factor > 0 also "depth_resid_median", the
         median |rendered - observed| ray depth of the rays that hit the map; with per_ray also
         "per_ray", each kept ray's share of the loss (render.losses.ray_losses), (R',) detached)
-        and the render. Rays that hit no voxel do not contribute.
+        and the render. Rays that hit no voxel do not contribute. moved: see `render`.
         """
         far, near = self.train_far(rays.t_gt), self.train_near(rays.t_gt)
-        rr = self.render(rays.rays_o, rays.rays_d, far, jitter, near)
+        rr = self.render(rays.rays_o, rays.rays_d, far, jitter, near, moved)
         k = rr.kept
         t_gt = rays.t_gt[k]
         mask = torch.ones_like(t_gt, dtype=torch.bool)

@@ -54,6 +54,7 @@ class SlamSystem:
         self.traj = Trajectory()
         self.tracking_loss = float("nan")  # the last frame's tracking loss (NaN: not tracked)
         self.tracking_ms: list[float] = []
+        self.align_ms: list[float] = []  # per frame with a point-to-SDF stage
         self._last: torch.Tensor | None = None
         self._prev: torch.Tensor | None = None
         self.frames_done = 0
@@ -76,7 +77,7 @@ class SlamSystem:
         c2w = res.c2w
         if self.mapping_due and res.skipped is None:
             c2w = self.map(fd, c2w)
-        self.record(frame, c2w, res.iter_ms, res.skipped, res.retries)
+        self.record(frame, c2w, res.iter_ms, res.skipped, res.retries, res.align_ms)
         return c2w
 
     def track(self, frame: FrameData) -> TrackResult:
@@ -117,7 +118,7 @@ class SlamSystem:
         if res.skipped is not None:
             return res
         problem = self.guard.problem(res, self._last)
-        iter_ms, retries = list(res.iter_ms), 0
+        iter_ms, retries, align_ms = list(res.iter_ms), 0, res.align_ms
         others = [g for g in guess if res.start is None or not torch.equal(g, res.start)]
         for other in others:
             if problem is None:
@@ -125,11 +126,14 @@ class SlamSystem:
             retries += 1
             res = self.tracker.track(self.nmap, frame, other)
             iter_ms += res.iter_ms
+            align_ms += res.align_ms
             problem = res.skipped or self.guard.problem(res, self._last)
         if problem is not None:
             self.guard.reject()
             lost = f"lost: {problem}"
-            return TrackResult(prediction, res.loss, res.iters, iter_ms, lost, retries=retries)
+            return TrackResult(
+                prediction, res.loss, res.iters, iter_ms, lost, retries=retries, align_ms=align_ms
+            )
         if self.guard.lost_in_a_row >= MAX_LOST_IN_A_ROW:
             log.warning(
                 "frame %d: tracking taken as it is after %d lost frames in a row",
@@ -148,7 +152,7 @@ class SlamSystem:
             100 * res.hits,
         )
         self.guard.accept(res)
-        return dataclasses.replace(res, iter_ms=iter_ms, retries=retries)
+        return dataclasses.replace(res, iter_ms=iter_ms, retries=retries, align_ms=align_ms)
 
     @property
     def mapping_due(self) -> bool:
@@ -167,11 +171,13 @@ class SlamSystem:
         tracking_ms: list[float],
         skipped: str | None = None,
         retries: int = 0,
+        align_ms: float = 0.0,
     ) -> None:
         """Book a finished frame with its final pose c2w (4, 4) and the times of its tracking
         iterations: the motion model, the trajectory, the frame count (checkpoints resume from it);
         skipped: why it was neither tracked nor mapped (TrackResult.skipped), if it was not;
-        retries: how often its tracking was rerun from another start (TrackResult.retries)."""
+        retries: how often its tracking was rerun from another start (TrackResult.retries);
+        align_ms: its point-to-SDF stage's time (TrackResult.align_ms, 0 without one)."""
         self.retries += retries
         if skipped is not None:
             log.warning("frame %d skipped (%s): kept the predicted pose", frame.index, skipped)
@@ -179,6 +185,8 @@ class SlamSystem:
         self.advance(c2w)
         self.traj.append(frame, c2w, frame.c2w_gt)
         self.tracking_ms.extend(tracking_ms)
+        if align_ms > 0:
+            self.align_ms.append(align_ms)
         self.frames_done += 1
 
     def advance(self, c2w: torch.Tensor) -> None:
@@ -231,6 +239,7 @@ class SlamSystem:
             "tracker_gen": self.tracker.gen.get_state(),
             "traj": self.traj.state_dict(),
             "tracking_ms": list(self.tracking_ms),
+            "align_ms": list(self.align_ms),
             "last": self._last,
             "prev": self._prev,
             "reference": self._reference,
@@ -248,6 +257,7 @@ class SlamSystem:
         self.tracker.gen.set_state(state["tracker_gen"])
         self.traj = Trajectory.from_state_dict(state["traj"])
         self.tracking_ms = list(state["tracking_ms"])
+        self.align_ms = list(state.get("align_ms", []))  # older checkpoints: none
         self._last, self._prev = state["last"], state["prev"]
         self._reference = state["reference"]
         self.frames_done = state["frames_done"]

@@ -8,10 +8,12 @@ from dataclasses import dataclass, field
 import torch
 
 from neuv_slam.config import LossConfig, TrackingConfig
-from neuv_slam.geometry import invert_pose, retract_pose
+from neuv_slam.geometry import backproject_depth, invert_pose, pose_distance, retract_pose
+from neuv_slam.render.sampling import RaySamples
 from neuv_slam.slam.gauss_newton import lm_step, pose_generators, ray_pose_gradients
 from neuv_slam.slam.neural_map import NeuralMap, RayRender
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
+from neuv_slam.slam.sdf_align import align_to_sdf
 
 __all__ = ["TrackResult", "Tracker", "motion_model", "predict_pose"]
 
@@ -29,6 +31,7 @@ class TrackResult:
     resid: float = 0.0  # median |rendered - observed| ray depth there, metres
     start: torch.Tensor | None = None  # (4, 4) the pose the optimisation started from
     retries: int = 0  # optimisations rerun from other starts (slam.guard)
+    align_ms: float = 0.0  # the point-to-SDF stage's time (tracking.sdf_iters), milliseconds
 
 
 class _Best:
@@ -71,6 +74,22 @@ def _stalled(best_losses: list[float], tol: float) -> bool:
         return False
     gain = best_losses[-2] - best_losses[-1]
     return 0 < gain < tol * best_losses[-2]
+
+
+# The point-to-SDF stage (tracking.sdf_iters) uses points whose SDF is within this many
+# truncations of zero (beyond, free space is flat at the truncation), and counts residuals beyond
+# SDF_HUBER_M (about the sensor's depth noise at 1-2 m) linearly.
+SDF_BAND = 0.8
+SDF_HUBER_M = 0.01
+# ... and its pose is kept only if at least this share of the guess's rays still hit the map.
+SDF_MIN_HITS = 0.98
+
+
+def _moved(a: torch.Tensor, b: torch.Tensor, pivot: float) -> float:
+    """How far pose b (4, 4) is from pose a: its translation plus its rotation's sweep at the
+    pivot depth, metres."""
+    dt, dr = pose_distance(a, b)
+    return float(dt + dr * pivot)
 
 
 def motion_model(cfg: TrackingConfig) -> str:
@@ -116,14 +135,50 @@ class Tracker:
         # so "lowest loss" picks the best pose rather than the luckiest draw of rays.
         u, v = sample_pixels(frame.valid, cfg.rays, cfg.border, self.gen)
         with nmap.field.frozen():
-            c2w0 = inits[0] if len(inits) == 1 else self._best_start(nmap, frame, u, v, inits)
+            guess, score = inits[0], None
+            if len(inits) > 1:
+                scores = self._scores(nmap, frame, u, v, inits)
+                best = min(range(len(scores)), key=lambda i: scores[i][0])
+                guess, score = inits[best], scores[best]
+            c2w0, t0 = guess, time.perf_counter()
+            if cfg.sdf_iters > 0:
+                c2w0 = self._sdf_start(nmap, frame, u, v, guess, score)
+            align_ms = (time.perf_counter() - t0) * 1000 if cfg.sdf_iters > 0 else 0.0
             # Rotate about the frame's median-depth point (see geometry.retract_pose).
             pivot = float(frame.depth[frame.valid].median())
             solve = self._adam if cfg.method == "paper" else self._gauss_newton
             res = solve(nmap, frame, u, v, c2w0, pivot)
         if not torch.isfinite(res.c2w).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
+        res.start = guess  # the guess it came from (slam.guard retries the others)
+        res.align_ms = align_ms
         return res
+
+    def _sdf_start(
+        self,
+        nmap: NeuralMap,
+        frame: FrameData,
+        u: torch.Tensor,
+        v: torch.Tensor,
+        guess: torch.Tensor,
+        score: tuple[float, int] | None,
+    ) -> torch.Tensor:
+        """The guess (4, 4) aligned to the map's SDF (slam.sdf_align, tracking.sdf_iters) if that
+        lowers the tracking loss on pixels (u, v) without losing rays off the map, else the guess;
+        score: the guess's `_scores`, if known. The alignment is cheap but unguarded, so the
+        rendering loss has the last word; the hits count too, since a pose whose rays leave the
+        map is scored on fewer, possibly easier, rays."""
+        cfg, k = self.cfg, frame.intrinsics
+        pu, pv = sample_pixels(frame.valid, cfg.sdf_points, 0, self.gen)
+        pts = backproject_depth(frame.depth, k.fx, k.fy, k.cx, k.cy)[pv, pu]
+        band = SDF_BAND * nmap.render_cfg.truncation
+        aligned = align_to_sdf(
+            nmap.hmv, nmap.field, pts, guess, cfg.sdf_iters, band, SDF_HUBER_M, cfg.early_stop
+        )
+        poses = torch.stack([aligned, guess] if score is None else [aligned])
+        scores = self._scores(nmap, frame, u, v, poses) + ([] if score is None else [score])
+        (loss_a, hits_a), (loss_g, hits_g) = scores
+        return aligned if loss_a < loss_g and hits_a >= SDF_MIN_HITS * hits_g else guess
 
     def _adam(
         self,
@@ -180,10 +235,14 @@ class Tracker:
         pivot: float,
     ) -> TrackResult:
         """Levenberg-Marquardt from c2w0 (4, 4) (slam.gauss_newton): a step that raises the loss
-        is undone and retried with more damping, one that lowers it relaxes the damping."""
+        is undone and retried with more damping, one that lowers it relaxes the damping. The rays
+        keep their samples, moved with the camera, until the pose is tracking.resample_m away
+        from where they were drawn."""
         cfg = self.cfg
         best = _Best(c2w0.clone())
         damping, step, c2w = cfg.damping, None, c2w0
+        # The samples last drawn and the pose they were drawn at (tracking.resample_m).
+        drawn: tuple[RaySamples, torch.Tensor] | None = None
         iter_ms: list[float] = []
         best_losses: list[float] = []  # after each iteration
         it = 0
@@ -192,9 +251,17 @@ class Tracker:
             rays = make_rays(frame, u, v, c2w)
             rays.rays_o = rays.rays_o.detach().clone().requires_grad_(True)
             rays.rays_d = rays.rays_d.detach().requires_grad_(True)
+            if drawn is not None and _moved(drawn[1], c2w, pivot) > cfg.resample_m:
+                drawn = None
             loss, parts, rr = nmap.ray_loss(
-                rays, self.loss_cfg, outlier_factor=cfg.outlier_factor, per_ray=True
+                rays,
+                self.loss_cfg,
+                outlier_factor=cfg.outlier_factor,
+                per_ray=True,
+                moved=None if drawn is None else drawn[0],
             )
+            if drawn is None:
+                drawn = (rr.samples, c2w)
             if rr.kept.numel() == 0:
                 return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
             if best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays):
@@ -218,24 +285,25 @@ class Tracker:
                 break
         return best.result(it, iter_ms, c2w0)
 
-    def _best_start(
+    def _scores(
         self,
         nmap: NeuralMap,
         frame: FrameData,
         u: torch.Tensor,
         v: torch.Tensor,
-        inits: torch.Tensor,
-    ) -> torch.Tensor:
-        """The candidate pose of inits (K, 4, 4) with the lowest loss on pixels (u, v); candidates
-        whose rays miss the map count as worst."""
-        losses = []
+        poses: torch.Tensor,
+    ) -> list[tuple[float, int]]:
+        """(tracking loss, rays hitting the map) of each pose of poses (K, 4, 4) on pixels
+        (u, v); the loss is inf for poses whose rays miss the map."""
+        scores = []
         with torch.no_grad():
-            for c2w in inits:
+            for c2w in poses:
                 loss, _, rr = nmap.ray_loss(
                     make_rays(frame, u, v, c2w),
                     self.loss_cfg,
                     outlier_factor=self.cfg.outlier_factor,
                 )
-                ok = rr.kept.numel() > 0 and bool(torch.isfinite(loss))
-                losses.append(float(loss) if ok else float("inf"))
-        return inits[min(range(len(losses)), key=losses.__getitem__)]
+                hits = rr.kept.numel()
+                ok = hits > 0 and bool(torch.isfinite(loss))
+                scores.append((float(loss) if ok else float("inf"), hits))
+        return scores

@@ -1,0 +1,98 @@
+"""Point-to-SDF alignment: the cheap first stage of tracking (tracking.sdf_iters).
+
+The frame's depth back-projected at some pixels gives points on the observed surface, and at the
+right pose the map's SDF is zero at every one of them. Gauss-Newton on the residuals SDF(T p)
+(metres), with Huber weights, moves the pose towards there: frame-to-model alignment against the
+SDF itself, as KinectFusion-style SDF trackers do (Bylow et al., RSS 2013). One iteration queries
+the field once per point, where rendering a ray queries it at every sample, so it costs a fraction
+of a rendering iteration; the rendering tracker (slam.tracker) then starts near its minimum.
+
+Only points inside allocated voxels whose SDF is within `band` of zero take part: further out the
+field is pulled to the truncation (free space), flat, with no gradient towards the surface.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from neuv_slam.field.vdf import VoxelField
+from neuv_slam.geometry import se3_exp
+from neuv_slam.map.hashmv import HashMV
+
+__all__ = ["align_to_sdf", "sdf_and_gradient", "sdf_residuals"]
+
+# Fewer points than this on the surface band: no step (the pose is not constrained).
+MIN_POINTS = 50
+
+
+def sdf_and_gradient(
+    hmv: HashMV, field: VoxelField, points: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The field's SDF and its spatial gradient at world points (N, 3) metres.
+
+    Returns index (M,) int64 of the points inside allocated voxels, sdf (M,) metres there and
+    grad (M, 3) d sdf / d point (world axes); both detached. The field is read as it is (callers
+    freeze it): one backward pass of the summed SDF gives every point's own gradient, since each
+    value depends on its point alone.
+    """
+    level, vid = hmv.locate(points)
+    index = torch.nonzero(level >= 0).squeeze(1)
+    p = points.detach()[index].requires_grad_(True)
+    with torch.enable_grad():
+        level, vid = level[index], vid[index]
+        s = field.query_sdf(hmv.voxel_vertex_ids(level, vid), hmv.local_coords(p, level, vid))
+        (grad,) = torch.autograd.grad(s.sum(), p) if index.numel() else (torch.zeros_like(p),)
+    return index, s.detach(), grad
+
+
+def sdf_residuals(
+    hmv: HashMV, field: VoxelField, pts_cam: torch.Tensor, c2w: torch.Tensor, band: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Residuals and their Jacobian for the camera-frame update c2w @ exp(xi).
+
+    pts_cam: (N, 3) camera-frame points (OpenCV axes, metres); c2w: (4, 4); band: metres.
+    Returns index (M,) of the points used (in voxels, |sdf| < band), r (M,) their SDF in metres
+    and J (M, 6) d r / d xi at xi = 0, xi = (rho, phi) as in geometry.se3_exp.
+    """
+    rot = c2w[:3, :3]
+    index, s, grad = sdf_and_gradient(hmv, field, pts_cam @ rot.T + c2w[:3, 3])
+    near = torch.nonzero(s.abs() < band).squeeze(1)
+    index, s, grad = index[near], s[near], grad[near]
+    # p_world = R (x + phi x x + rho) + t to first order: d/d rho = R, d/d phi = -R [x]_x, so
+    # grad . d p = (R^T grad) . rho + (x cross R^T grad) . phi.
+    g_cam = grad @ rot
+    jac = torch.cat([g_cam, torch.linalg.cross(pts_cam[index], g_cam)], dim=1)
+    return index, s, jac
+
+
+def align_to_sdf(
+    hmv: HashMV,
+    field: VoxelField,
+    pts_cam: torch.Tensor,
+    c2w: torch.Tensor,
+    iters: int,
+    band: float,
+    huber: float,
+    early_stop: float = 0.0,
+) -> torch.Tensor:
+    """The pose c2w (4, 4) moved by up to `iters` Gauss-Newton steps on sdf_residuals with Huber
+    weights (residuals beyond `huber` metres count linearly). Stops early when fewer than
+    MIN_POINTS points take part, or after a step below early_stop in every coordinate of xi.
+    pts_cam: (N, 3) camera-frame points of the frame's depth. The 6 x 6 solve is in float64, as
+    in slam.gauss_newton."""
+    for _ in range(iters):
+        _, r, jac = sdf_residuals(hmv, field, pts_cam, c2w, band)
+        if r.numel() < MIN_POINTS:
+            break
+        r, jac = r.double(), jac.double()
+        w = (huber / r.abs().clamp_min(1e-12)).clamp(max=1.0)
+        jtj = (jac.T * w) @ jac
+        eye = torch.eye(6, dtype=jtj.dtype, device=jtj.device)
+        # A relative and an absolute floor on the diagonal: points on one plane leave three
+        # directions unconstrained.
+        jtj = jtj + 1e-6 * torch.diag(jtj.diagonal()) + 1e-9 * eye
+        delta = -torch.linalg.solve(jtj, (jac.T * w) @ r).to(c2w.dtype)
+        c2w = c2w @ se3_exp(delta)
+        if delta.abs().max() < early_stop:
+            break
+    return c2w
