@@ -48,7 +48,9 @@ def test_default_output_folder(tmp_path, folder_config, monkeypatch):
     assert main([str(folder_config), "--preset", "fast"]) == 0
     (run,) = (tmp_path / "outputs" / "mine").iterdir()
     assert len(run.name) == len("YYYYmmdd-HHMMSS") and is_complete(run)
-    assert yaml.safe_load((run / "config.yaml").read_text())["tracking"]["iters"] == 10
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    preset = yaml.safe_load((REPO / "configs" / "presets" / "fast.yaml").read_text())
+    assert saved["tracking"]["iters"] == preset["tracking"]["iters"] != 30  # base: 30
 
 
 def _bad_input_cases(tmp_path: Path, cfg: Path) -> dict[str, tuple[list[str], str]]:

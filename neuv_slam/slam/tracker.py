@@ -251,7 +251,9 @@ class Tracker:
             rays = make_rays(frame, u, v, c2w)
             rays.rays_o = rays.rays_o.detach().clone().requires_grad_(True)
             rays.rays_d = rays.rays_d.detach().requires_grad_(True)
-            if drawn is not None and _moved(drawn[1], c2w, pivot) > cfg.resample_m:
+            if drawn is not None and (
+                cfg.resample_m == 0 or _moved(drawn[1], c2w, pivot) > cfg.resample_m
+            ):
                 drawn = None
             loss, parts, rr = nmap.ray_loss(
                 rays,
