@@ -92,6 +92,17 @@ def _moved(a: torch.Tensor, b: torch.Tensor, pivot: float) -> float:
     return float(dt + dr * pivot)
 
 
+def _reusable(
+    drawn: tuple[RaySamples, torch.Tensor] | None, c2w: torch.Tensor, pivot: float, limit: float
+) -> RaySamples | None:
+    """The samples last drawn, (samples, the pose (4, 4) they were drawn at), if they may be moved
+    to pose c2w (4, 4): within `limit` metres (`_moved`) of where they were drawn, never with
+    limit 0 (tracking.resample_m). None: draw anew."""
+    if drawn is None or limit == 0 or _moved(drawn[1], c2w, pivot) > limit:
+        return None
+    return drawn[0]
+
+
 def motion_model(cfg: TrackingConfig) -> str:
     """tracking.motion with "auto" resolved: the paper's tracker starts from the last pose, Gauss-
     Newton from frame-to-frame odometry (and the last pose)."""
@@ -251,18 +262,11 @@ class Tracker:
             rays = make_rays(frame, u, v, c2w)
             rays.rays_o = rays.rays_o.detach().clone().requires_grad_(True)
             rays.rays_d = rays.rays_d.detach().requires_grad_(True)
-            if drawn is not None and (
-                cfg.resample_m == 0 or _moved(drawn[1], c2w, pivot) > cfg.resample_m
-            ):
-                drawn = None
+            moved = _reusable(drawn, c2w, pivot, cfg.resample_m)
             loss, parts, rr = nmap.ray_loss(
-                rays,
-                self.loss_cfg,
-                outlier_factor=cfg.outlier_factor,
-                per_ray=True,
-                moved=None if drawn is None else drawn[0],
+                rays, self.loss_cfg, outlier_factor=cfg.outlier_factor, per_ray=True, moved=moved
             )
-            if drawn is None:
+            if moved is None:
                 drawn = (rr.samples, c2w)
             if rr.kept.numel() == 0:
                 return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
