@@ -139,7 +139,8 @@ class Tracker:
 
     def track(self, nmap: NeuralMap, frame: FrameData, c2w_init: torch.Tensor) -> TrackResult:
         """c2w_init: (4, 4) initial pose, or (K, 4, 4) candidates (predict_pose): the optimisation
-        starts from the candidate with the lowest loss on the frame's rays."""
+        starts from the candidate with the lowest loss on the frame's rays, first aligned to the
+        map's SDF where tracking.sdf_iters > 0 (`_sdf_start`)."""
         cfg = self.cfg
         inits = c2w_init.detach().to(nmap.device, torch.float32).reshape(-1, 4, 4)
         # One pixel set for all iterations: the losses of different iterations are then comparable,
