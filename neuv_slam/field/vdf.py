@@ -243,26 +243,27 @@ class VoxelField(nn.Module):
         return self.query_sdf(vertex_ids, uvw, rows), self.query_color(vertex_ids, uvw, rows)
 
     def query_points(
-        self, hmv: HashMV, points: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        self, hmv: HashMV, points: torch.Tensor, color: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         """Query world points through the map's ownership rule (dense voxel first, then sparse).
 
         hmv: the ``HashMV`` whose vertex ids index this field; points: (N, 3) world metres.
-        Returns, on the field's device, sdf (N,) metres, rgb (N, 3) in [0, 1] and valid (N,) bool; points
-        in no allocated voxel are invalid and get sdf 0 and rgb 0 (mask them, they carry no information).
+        Returns, on the field's device, sdf (N,) metres, rgb (N, 3) in [0, 1] (None with
+        color=False: the decoder is skipped) and valid (N,) bool; points in no allocated voxel are
+        invalid and get sdf 0 and rgb 0 (mask them, they carry no information).
         """
         level, voxel_id = hmv.locate(points)
         dev, dtype = self.sdf_raw.device, self.sdf_raw.dtype
         valid = level >= 0
         sdf = torch.zeros(points.shape[0], device=dev, dtype=dtype)
-        rgb = torch.zeros(points.shape[0], 3, device=dev, dtype=dtype)
+        rgb = torch.zeros(points.shape[0], 3, device=dev, dtype=dtype) if color else None
         if bool(valid.any()):
             lv, vid = level[valid], voxel_id[valid]
             ids = hmv.voxel_vertex_ids(lv, vid).to(dev)
             uvw = hmv.local_coords(points.to(valid.device)[valid], lv, vid).to(dev)
-            s, c = self.query(ids, uvw)
-            sdf = sdf.index_put((valid.to(dev),), s)
-            rgb = rgb.index_put((valid.to(dev),), c)
+            sdf = sdf.index_put((valid.to(dev),), self.query_sdf(ids, uvw))
+            if color:
+                rgb = rgb.index_put((valid.to(dev),), self.query_color(ids, uvw))
         return sdf, rgb, valid.to(dev)
 
     def set_sdf(self, vertex_ids: torch.Tensor, sdf: torch.Tensor) -> None:

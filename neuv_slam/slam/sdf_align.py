@@ -35,14 +35,12 @@ def sdf_and_gradient(
     freeze it): one backward pass of the summed SDF gives every point's own gradient, since each
     value depends on its point alone.
     """
-    level, vid = hmv.locate(points)
-    index = torch.nonzero(level >= 0).squeeze(1)
-    p = points.detach()[index].requires_grad_(True)
+    p = points.detach().requires_grad_(True)
     with torch.enable_grad():
-        level, vid = level[index], vid[index]
-        s = field.query_sdf(hmv.voxel_vertex_ids(level, vid), hmv.local_coords(p, level, vid))
-        (grad,) = torch.autograd.grad(s.sum(), p) if index.numel() else (torch.zeros_like(p),)
-    return index, s.detach(), grad
+        sdf, _, valid = field.query_points(hmv, p, color=False)
+        (grad,) = torch.autograd.grad(sdf.sum(), p) if valid.any() else (torch.zeros_like(p),)
+    index = torch.nonzero(valid).squeeze(1)
+    return index, sdf.detach()[index], grad[index]
 
 
 def sdf_residuals(

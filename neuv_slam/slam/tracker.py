@@ -152,10 +152,11 @@ class Tracker:
                 scores = self._scores(nmap, frame, u, v, inits)
                 best = min(range(len(scores)), key=lambda i: scores[i][0])
                 guess, score = inits[best], scores[best]
-            c2w0, t0 = guess, time.perf_counter()
+            c2w0, align_ms = guess, 0.0
             if cfg.sdf_iters > 0:
+                t0 = time.perf_counter()
                 c2w0 = self._sdf_start(nmap, frame, u, v, guess, score)
-            align_ms = (time.perf_counter() - t0) * 1000 if cfg.sdf_iters > 0 else 0.0
+                align_ms = (time.perf_counter() - t0) * 1000
             # Rotate about the frame's median-depth point (see geometry.retract_pose).
             pivot = float(frame.depth[frame.valid].median())
             solve = self._adam if cfg.method == "paper" else self._gauss_newton
