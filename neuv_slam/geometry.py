@@ -9,6 +9,7 @@ import torch
 
 __all__ = [
     "backproject_depth",
+    "backproject_pixels",
     "invert_pose",
     "pixel_rays",
     "pose_distance",
@@ -36,9 +37,17 @@ def backproject_depth(
         torch.arange(w, device=depth.device, dtype=depth.dtype),
         indexing="ij",
     )
-    x = (u - cx) / fx * depth
-    y = (v - cy) / fy * depth
-    return torch.stack([x, y, depth], dim=-1)
+    return backproject_pixels(u, v, depth, fx, fy, cx, cy)
+
+
+def backproject_pixels(
+    u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, fx: float, fy: float, cx: float, cy: float
+) -> torch.Tensor:
+    """Camera-frame points of pixels: u, v (...) column and row (integers are pixel centres), z
+    (...) their z-depths in metres. Returns (..., 3) points in OpenCV camera axes, in z's dtype
+    (backproject_depth of a whole image, for the pixels at hand only)."""
+    u, v = u.to(z.dtype), v.to(z.dtype)
+    return torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], dim=-1)
 
 
 def pixel_rays(

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import torch
 
-from neuv_slam.geometry import invert_pose, retract_pose, se3_exp, se3_log, skew
+from neuv_slam.geometry import (
+    backproject_depth,
+    backproject_pixels,
+    invert_pose,
+    retract_pose,
+    se3_exp,
+    se3_log,
+    skew,
+)
 
 
 def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
@@ -58,3 +66,12 @@ def test_retract_pose_rotates_about_the_pivot():
     assert not torch.allclose(spin[:3, 3], c2w[:3, 3])
     xi = torch.tensor([0.03, -0.01, 0.02, 0, 0, 0], dtype=torch.float64)
     assert torch.allclose(retract_pose(c2w, xi, depth), retract_pose(c2w, xi), atol=1e-12)
+
+
+def test_backproject_pixels_equal_the_whole_image_backprojection():
+    g = torch.Generator().manual_seed(0)
+    depth = torch.rand(30, 40, generator=g) * 3
+    u = torch.randint(40, (100,), generator=g)
+    v = torch.randint(30, (100,), generator=g)
+    image = backproject_depth(depth, 50.0, 55.0, 19.5, 14.0)
+    assert torch.equal(backproject_pixels(u, v, depth[v, u], 50.0, 55.0, 19.5, 14.0), image[v, u])

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import torch
 
 from neuv_slam.config import LossConfig, TrackingConfig
-from neuv_slam.geometry import backproject_depth, invert_pose, pose_distance, retract_pose
+from neuv_slam.geometry import backproject_pixels, invert_pose, pose_distance, retract_pose
 from neuv_slam.render.sampling import RaySamples
 from neuv_slam.slam.gauss_newton import lm_step, pose_generators, ray_pose_gradients
 from neuv_slam.slam.neural_map import NeuralMap, RayRender
@@ -183,7 +183,7 @@ class Tracker:
         map is scored on fewer, possibly easier, rays."""
         cfg, k = self.cfg, frame.intrinsics
         pu, pv = sample_pixels(frame.valid, cfg.sdf_points, 0, self.gen)
-        pts = backproject_depth(frame.depth, k.fx, k.fy, k.cx, k.cy)[pv, pu]
+        pts = backproject_pixels(pu, pv, frame.depth[pv, pu], k.fx, k.fy, k.cx, k.cy)
         band = SDF_BAND * nmap.render_cfg.truncation
         aligned = align_to_sdf(
             nmap.hmv, nmap.field, pts, guess, cfg.sdf_iters, band, SDF_HUBER_M, cfg.early_stop
