@@ -72,7 +72,10 @@ def test_preset_then_overrides_on_top(tmp_path):
 def test_shipped_fast_preset():
     cfg = load_config(CONFIGS / "demo.yaml", preset="fast")
     t, m = cfg.tracking, cfg.mapping
-    assert (t.iters, t.sdf_iters, m.iters, m.rays, m.every) == (5, 8, 5, 512, 1)
+    assert (t.iters, t.sdf_iters, m.iters, m.rays, m.every) == (5, 8, 7, 512, 1)
+    assert (
+        cfg.render.step_size == 0.2 and load_config(CONFIGS / "demo.yaml").render.step_size == 0.1
+    )
     assert load_config(CONFIGS / "demo.yaml").tracking.sdf_iters == 0  # base: no SDF stage
     assert (
         cfg.mapping.refine_poses is False

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from neuv_slam.field.interp import interpolate, interpolate_corners, trilinear_weights
+from neuv_slam.field.interp import blend, interpolate, interpolate_corners, trilinear_weights
 from neuv_slam.map.keys import CORNER_OFFSETS
 
 
@@ -73,6 +73,61 @@ def test_gradcheck_float64():
 def test_corners_variant_equals_gather():
     values, ids, uvw = _random_case()
     torch.testing.assert_close(interpolate_corners(values[ids], uvw), interpolate(values, ids, uvw))
+
+
+@pytest.mark.parametrize("channels", [1, 5])
+@pytest.mark.parametrize("needs", ["both", "values", "weights"])
+def test_blend_matches_gather_and_sum(needs, channels):
+    """The fused blend against the plain-autograd gather, multiply and sum, values and gradients,
+    with each input alone requiring grad (the backward computes only what is asked), for one
+    channel (the SDF, its own backward branch) and several."""
+    values, ids, uvw = _random_case(n=9, v=12, c=channels)
+    w = trilinear_weights(uvw) * 1.3  # any weights, not only a partition of unity
+    a_v, a_w = values.clone(), w.clone()
+    b_v, b_w = values.clone(), w.clone()
+    inputs_a, inputs_b = [], []
+    if needs in ("both", "values"):
+        inputs_a.append(a_v.requires_grad_())
+        inputs_b.append(b_v.requires_grad_())
+    if needs in ("both", "weights"):
+        inputs_a.append(a_w.requires_grad_())
+        inputs_b.append(b_w.requires_grad_())
+    fused = blend(a_v, ids, a_w)
+    ref = (b_w[:, :, None] * b_v[ids]).sum(1)
+    torch.testing.assert_close(fused, ref)
+    g = torch.randn_like(ref)
+    for x, y in zip(
+        torch.autograd.grad(fused, inputs_a, g), torch.autograd.grad(ref, inputs_b, g), strict=True
+    ):
+        torch.testing.assert_close(x, y)
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_blend_gradcheck_float64(channels):
+    values, ids, uvw = _random_case(n=5, v=9, c=channels)
+    w = trilinear_weights(uvw).requires_grad_()
+    values.requires_grad_()
+    assert torch.autograd.gradcheck(lambda v, ww: blend(v, ids, ww), (values, w))
+
+
+def test_blend_gradient_reaches_a_sparse_embedding_table():
+    """The mapper's sparse path: the blended table is F.embedding(rows, param, sparse=True)."""
+    param = torch.randn(30, 4, dtype=torch.float64, requires_grad=True)
+    rows = torch.tensor([3, 7, 11, 29])
+    _, ids, uvw = _random_case(n=6, v=4, c=4)
+    table = torch.nn.functional.embedding(rows, param, sparse=True)
+    blend(table, ids, trilinear_weights(uvw)).sum().backward()
+    ref = param.detach().clone().requires_grad_()
+    (trilinear_weights(uvw)[:, :, None] * ref[rows][ids]).sum().backward()
+    torch.testing.assert_close(param.grad.to_dense(), ref.grad)
+
+
+def test_blend_rejects_weights_of_another_shape_or_dtype():
+    values, ids, uvw = _random_case()
+    with pytest.raises(ValueError, match="blend: weights"):
+        blend(values, ids, trilinear_weights(uvw).float())
+    with pytest.raises(ValueError, match="blend: weights"):
+        blend(values, ids, trilinear_weights(uvw)[:, :4])
 
 
 def test_float32_dtype_and_empty_batch():

@@ -109,12 +109,14 @@ def scene(tmp_path_factory):
     return cfg, make_dataset(cfg.data)
 
 
-@pytest.mark.parametrize("gap", [1, 3])
-def test_frame_to_frame_recovers_the_scene_motion(scene, gap):
-    """Built-in scene, frames 10 apart by `gap` (2 cm / 1 degree per frame): the relative pose
-    to within 4 mm and 0.4 degrees, where the identity is off by the whole motion."""
+@pytest.mark.parametrize("first, gap", [(10, 1), (10, 3), (0, 3), (0, 4)])
+def test_frame_to_frame_recovers_the_scene_motion(scene, first, gap):
+    """Built-in scene, frames `first` and `first + gap` (2 cm / 1 degree per frame): the relative
+    pose to within 4 mm and 0.4 degrees, where the identity is off by the whole motion. From
+    frame 0, 3 and 4 frames on, the far wall moves by more than 0.15 m: with that coarse gate ICP
+    slid 16-17 cm along the floor."""
     _, ds = scene
-    a, b = ds[10], ds[10 + gap]
+    a, b = ds[first], ds[first + gap]
     T, used = frame_to_frame(torch.as_tensor(b.depth), torch.as_tensor(a.depth), a.intrinsics)
     truth = torch.as_tensor(np.linalg.inv(a.c2w_gt) @ b.c2w_gt)
     dt, dr = pose_distance(T.double(), truth)

@@ -225,27 +225,40 @@ def _grid_samples(
 
     steps: (2,) metres per level; u: (R,) grid offset in [0, 1). Returns (R, N) tensors: t, valid, level,
     voxel_id, and run, run_lo, run_hi of the chain of touching intervals each sample lies in.
+    The samples are generated as one flat list (interval by interval, each interval's grid depths in
+    order, so row by row in depth order) and scattered to their columns: no (R, K, M) grid of
+    candidates and no sort.
     """
+    r, k = iv.t_in.shape
     step = steps[iv.level.clamp_min(0)]  # (R, K)
     j0 = torch.ceil(iv.t_in / step - u[:, None])
     j1 = torch.ceil(iv.t_out / step - u[:, None])
-    count = torch.where(iv.valid, (j1 - j0).clamp_min(0), 0).to(torch.int64)
-    width = int(count.max()) if count.numel() else 0
-    m = torch.arange(width, device=u.device, dtype=u.dtype)
-    t = (j0[..., None] + m + u[:, None, None]) * step[..., None]  # (R, K, M)
-    ok = (m < count[..., None]) & (t >= iv.t_in[..., None]) & (t < iv.t_out[..., None])
-    index, valid = pack_valid(ok.flatten(1))
+    count = torch.where(iv.valid, (j1 - j0).clamp_min(0), 0).to(torch.int64).flatten()
+    interval = torch.repeat_interleave(torch.arange(r * k, device=u.device), count)
+    first = torch.cumsum(count, 0) - count  # flat position of each interval's first candidate
+    m = (torch.arange(interval.numel(), device=u.device) - first[interval]).to(u.dtype)
+    row = interval // max(k, 1)
+    t = (j0.flatten()[interval] + m + u[row]) * step.flatten()[interval]
+    # The grid arithmetic can round a candidate to just outside its interval.
+    ok = (t >= iv.t_in.flatten()[interval]) & (t < iv.t_out.flatten()[interval])
+    interval, row, t = interval[ok], row[ok], t[ok]
+    per_row = torch.bincount(row, minlength=r)
+    width = int(per_row.max()) if r else 0
+    col = torch.arange(row.numel(), device=u.device) - (torch.cumsum(per_row, 0) - per_row)[row]
     run, lo, hi = _runs(iv)
-    out = {"t": _gather(t.flatten(1), index), "valid": valid}
-    per_interval = {
-        "level": iv.level,
-        "voxel_id": iv.voxel_id,
-        "run": run,
-        "run_lo": lo,
-        "run_hi": hi,
+    out = {"valid": torch.zeros((r, width), dtype=torch.bool, device=u.device)}
+    out["valid"][row, col] = True
+    per_sample = {
+        "t": t,
+        "level": iv.level.flatten()[interval],
+        "voxel_id": iv.voxel_id.flatten()[interval],
+        "run": run.flatten()[interval],
+        "run_lo": lo.flatten()[interval],
+        "run_hi": hi.flatten()[interval],
     }
-    for name, x in per_interval.items():
-        out[name] = _gather(x[..., None].expand(-1, -1, width).flatten(1), index)
+    for name, x in per_sample.items():
+        out[name] = x.new_zeros((r, width))
+        out[name][row, col] = x
     return out
 
 

@@ -18,9 +18,12 @@ __all__ = ["downsample_depth", "frame_to_frame", "icp_step", "vertex_normal_maps
 # Pyramid levels: image widths within these bounds, at most this many, coarse to fine.
 _MIN_WIDTH, _MAX_WIDTH, _MAX_LEVELS = 40, 320, 3
 _ITERS = (8, 5, 3)  # Gauss-Newton iterations per level, coarsest first
-# Correspondences further apart than this are outliers (metres, coarsest level first): wide
-# enough for a fast hand-held motion at the coarse level, tight at the fine one.
-_MAX_DIST = (0.15, 0.08, 0.04)
+# Correspondences further apart than this are outliers (metres, coarsest level first). The
+# coarse gate must pass the far points of a fast hand-held motion: 3 degrees move a point 4 m
+# away by 0.21 m. At 0.15 m the far wall was cut off and ICP slid along the floor (13.7 cm off
+# on the built-in scene's first step at every 3rd frame); 0.3 / 0.1 m gave the same or better
+# steps on every excerpt and stride tried (docs/results.md, "2026-12-17 (late night)").
+_MAX_DIST = (0.3, 0.1, 0.04)
 _HUBER_M = 0.01  # residuals beyond this get Huber weights
 _MAX_POINTS = 20000  # source points per level (a regular subsample beyond)
 _BLOCK_SPREAD = 0.05  # a 2x2 block straddling a depth edge (spread > 5 % of depth) is invalid
