@@ -209,7 +209,7 @@ def test_ray_losses_are_each_rays_share_of_total_loss(color_norm, power):
     args = (render, sdf, t, valid, color_gt, depth_gt, ST, w)
     loss, _ = total_loss(*args, mask=mask)
     shares = ray_losses(*args, mask=mask)
-    assert shares.shape == (r,) and float(shares[4]) == 0.0
+    assert shares.shape == (r,) and float(shares[4].detach()) == 0.0
     torch.testing.assert_close(shares.sum(), loss, rtol=1e-12, atol=0)
     (grad_sdf, grad_color, grad_depth) = torch.autograd.grad(shares[1], [sdf, color, depth])
     others = torch.arange(r) != 1
