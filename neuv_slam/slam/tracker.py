@@ -85,22 +85,17 @@ SDF_HUBER_M = 0.01
 SDF_MIN_HITS = 0.98
 
 
-def _moved(a: torch.Tensor, b: torch.Tensor, pivot: float) -> float:
-    """How far pose b (4, 4) is from pose a: its translation plus its rotation's sweep at the
-    pivot depth, metres."""
-    dt, dr = pose_distance(a, b)
-    return float(dt + dr * pivot)
-
-
 def _reusable(
     drawn: tuple[RaySamples, torch.Tensor] | None, c2w: torch.Tensor, pivot: float, limit: float
 ) -> RaySamples | None:
     """The samples last drawn, (samples, the pose (4, 4) they were drawn at), if they may be moved
-    to pose c2w (4, 4): within `limit` metres (`_moved`) of where they were drawn, never with
-    limit 0 (tracking.resample_m). None: draw anew."""
-    if drawn is None or limit == 0 or _moved(drawn[1], c2w, pivot) > limit:
+    to pose c2w (4, 4): within `limit` metres of where they were drawn (translation plus the
+    rotation's sweep at the pivot depth), never with limit 0 (tracking.resample_m). None: draw
+    anew."""
+    if drawn is None or limit == 0:
         return None
-    return drawn[0]
+    dt, dr = pose_distance(drawn[1], c2w)
+    return drawn[0] if float(dt + dr * pivot) <= limit else None
 
 
 def motion_model(cfg: TrackingConfig) -> str:
@@ -188,9 +183,8 @@ class Tracker:
         aligned = align_to_sdf(
             nmap.hmv, nmap.field, pts, guess, cfg.sdf_iters, band, SDF_HUBER_M, cfg.early_stop
         )
-        poses = torch.stack([aligned, guess] if score is None else [aligned])
-        scores = self._scores(nmap, frame, u, v, poses) + ([] if score is None else [score])
-        (loss_a, hits_a), (loss_g, hits_g) = scores
+        ((loss_a, hits_a),) = self._scores(nmap, frame, u, v, aligned[None])
+        loss_g, hits_g = score or self._scores(nmap, frame, u, v, guess[None])[0]
         return aligned if loss_a < loss_g and hits_a >= SDF_MIN_HITS * hits_g else guess
 
     def _adam(
