@@ -8,7 +8,12 @@ import torch
 
 from neuv_slam.map import HashMV
 from neuv_slam.render.raycast import lattice_segments
-from neuv_slam.render.sampling import ray_intervals, relocate_samples, sample_rays
+from neuv_slam.render.sampling import (
+    ray_intervals,
+    relocate_samples,
+    sample_points,
+    sample_rays,
+)
 
 F64 = torch.float64
 
@@ -112,9 +117,11 @@ def test_samples_equal_the_reference_grid(seed):
         assert bool((s.t[row][1:] >= s.t[row][:-1]).all())  # sorted, padding included
         assert bool((s.level[row][~v] == -1).all()) and bool((s.voxel_id[row][~v] == -1).all())
     # No sample outside allocated voxels: every sample's point is owned by its voxel.
-    lv, vid = m.locate(s.points[s.valid].detach())
+    points = sample_points(s, o, d)
+    lv, vid = m.locate(points[s.valid])
     assert torch.equal(lv, s.level[s.valid]) and torch.equal(vid, s.voxel_id[s.valid])
-    assert torch.allclose(s.points, o[s.ray_index, None] + s.t[..., None] * d[s.ray_index, None])
+    for row, r in enumerate(hit):
+        assert torch.allclose(points[row], o[r] + s.t[row, :, None] * d[r])
 
 
 def test_owner_rule_and_cells_on_a_hand_built_map():
@@ -245,7 +252,7 @@ def test_points_carry_gradients_to_the_rays():
     o.requires_grad_(True)
     d.requires_grad_(True)
     s = sample_rays(m, o, d, near, far)
-    s.points.sum().backward()
+    sample_points(s, o, d).sum().backward()
     kept = s.ray_index
     assert torch.equal(o.grad[kept], torch.full((kept.numel(), 3), float(s.t.shape[1]), dtype=F64))
     assert torch.allclose(d.grad[kept], s.t.sum(dim=1, keepdim=True).expand(-1, 3))
@@ -256,12 +263,13 @@ def test_float32_samples_stay_in_their_voxels():
     m = _random_map(10)
     o, d, near, far = _rays(40, seed=11)
     s = sample_rays(m, o.float(), d.float(), near.float(), far.float())
-    assert s.t.dtype == torch.float32 and s.points.dtype == torch.float32
-    lv, vid = m.locate(s.points[s.valid].detach())
+    points = sample_points(s, o.float(), d.float())
+    assert s.t.dtype == torch.float32 and points.dtype == torch.float32
+    lv, vid = m.locate(points[s.valid])
     wrong = (lv != s.level[s.valid]) | (vid != s.voxel_id[s.valid])
     assert float(wrong.float().mean()) < 1e-3
     # Disagreements only where float32 rounding puts a point on a face.
-    p = s.points[s.valid].detach()[wrong].double() / m.dense_size
+    p = points[s.valid][wrong].double() / m.dense_size
     assert bool(((p - p.round()).abs() < 1e-4).any(dim=1).all())
 
 
@@ -283,7 +291,8 @@ def test_empty_batches():
     one = torch.ones(1, dtype=F64)
     for args in ((o, d, 0 * one, one), (o[:0], d[:0], one[:0], one[:0])):
         s = sample_rays(m, *args)
-        assert s.ray_index.numel() == 0 and s.t.shape[0] == 0 and s.points.shape[-1] == 3
+        assert s.ray_index.numel() == 0 and s.t.shape[0] == 0
+        assert sample_points(s, args[0], args[1]).shape == (0, s.t.shape[1], 3)
 
 
 def _moved_rays(o, d, degrees, shift):
@@ -324,7 +333,7 @@ def test_relocated_samples_equal_a_per_sample_loop():
         assert torch.equal(moved.level[i, :n], level) and bool((moved.level[i, n:] == -1).all())
         assert torch.equal(moved.voxel_id[i, :n], vid)
         assert torch.equal(moved.delta[i, :n], delta) and bool((moved.delta[i, n:] == 0).all())
-        torch.testing.assert_close(moved.points[i, :n], o2[r] + t[:, None] * d2[r])
+        torch.testing.assert_close(sample_points(moved, o2, d2)[i, :n], o2[r] + t[:, None] * d2[r])
 
 
 def test_relocating_unmoved_rays_gives_the_same_samples():
@@ -332,7 +341,7 @@ def test_relocating_unmoved_rays_gives_the_same_samples():
     o, d, near, far = _rays(50, seed=4)
     s = sample_rays(m, o, d, near, far, step_size=0.1, max_samples=96)
     same = relocate_samples(m, s, o, d)
-    for name in ("t", "valid", "level", "voxel_id", "ray_index", "delta", "points"):
+    for name in ("t", "valid", "level", "voxel_id", "ray_index", "delta"):
         assert torch.equal(getattr(same, name), getattr(s, name)), name
 
 
@@ -342,7 +351,7 @@ def test_relocated_points_carry_gradients_to_the_rays():
     s = sample_rays(m, o, d, near, far)
     o2 = o.clone().requires_grad_(True)
     moved = relocate_samples(m, s, o2, d)
-    moved.points[moved.valid].sum().backward()
+    sample_points(moved, o2, d)[moved.valid].sum().backward()
     counts = torch.zeros(o.shape[0], dtype=F64).index_add_(
         0, moved.ray_index, moved.valid.sum(dim=1).to(F64)
     )

@@ -9,7 +9,7 @@ import torch
 
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.map import HashMV
-from neuv_slam.render.sampling import sample_rays
+from neuv_slam.render.sampling import sample_points, sample_rays
 from neuv_slam.render.volume import first_crossing, render_rays, render_samples, sdf_weights
 
 F64 = torch.float64
@@ -223,7 +223,7 @@ def test_plane_depth_with_an_analytic_sdf(plane_maps, deg):
     o, d, near, far = _plane_rays(basis, deg, 96, seed=deg)
     s = sample_rays(m, o, d, near, far, jitter=torch.Generator().manual_seed(deg))
     assert s.ray_index.numel() == 96
-    sdf = (s.points - ORIGIN) @ NORMAL
+    sdf = (sample_points(s, o, d) - ORIGIN) @ NORMAL
     rgb = torch.zeros(*sdf.shape, 3, dtype=F64)
     for st, band in ((0.02, None), (0.05, 0.1)):
         out = render_rays(sdf, rgb, s.t, s.valid, st, s.delta, band)
@@ -238,7 +238,7 @@ def test_plane_depth_single_level_with_the_papers_sums(plane_maps, deg):
     m, basis = plane_maps[False]
     o, d, near, far = _plane_rays(basis, deg, 64, seed=deg + 1)
     s = sample_rays(m, o, d, near, far)
-    sdf = (s.points - ORIGIN) @ NORMAL
+    sdf = (sample_points(s, o, d) - ORIGIN) @ NORMAL
     out = render_rays(sdf, torch.zeros(*sdf.shape, 3, dtype=F64), s.t, s.valid, 0.02)
     assert float((out.depth - DIST).abs().max()) < 5e-3
 

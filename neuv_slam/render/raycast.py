@@ -158,10 +158,15 @@ def pack_valid(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     valid: (R, K) bool. Returns (index (R, K') int64 column of each packed entry in the original row,
     packed_valid (R, K') bool), K' = the largest count of True in a row; padding points at column 0.
     """
-    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)
-    width = int(valid.sum(dim=1).max()) if valid.numel() else 0
-    index = order[:, :width]
-    packed = torch.gather(valid, 1, index)
+    r, k = valid.shape
+    count = valid.sum(dim=1, keepdim=True)
+    width = int(count.max()) if valid.numel() else 0
+    # Each True entry's rank in its row is its packed column; False entries go to a spare column.
+    rank = torch.where(valid, torch.cumsum(valid, dim=1) - 1, width)
+    columns = torch.arange(k, device=valid.device).expand(r, k)
+    index = torch.zeros((r, width + 1), dtype=torch.int64, device=valid.device)
+    index = index.scatter_(1, rank, columns)[:, :width]
+    packed = torch.arange(width, device=valid.device) < count
     return torch.where(packed, index, torch.zeros_like(index)), packed
 
 
@@ -182,12 +187,13 @@ def split_segments(
         safe_d = torch.where(d == 0, torch.ones_like(d), d)[:, None, :]
         t = (mids - o[:, None, :]) / safe_d
         inside = (d[:, None, :] != 0) & (t > seg.t_in[..., None]) & (t < seg.t_out[..., None])
-        t = torch.where(inside, t, torch.full_like(t, torch.inf))
-        bounds = torch.cat([seg.t_in[..., None], t, seg.t_out[..., None]], dim=-1)
-        bounds = bounds.sort(dim=-1).values  # (R, K, 5): t_in, crossings, t_out, then inf
-        # Where fewer than 3 planes are crossed, t_out sits before the infs; repeat it so that the
-        # children past the last real one have zero length.
-        bounds = torch.minimum(bounds, seg.t_out[..., None])
+        # The crossings in order (three compare-and-swaps), those not inside the segment last at
+        # t_out, so that the children past the last real one have zero length.
+        a, b, c = torch.where(inside, t, seg.t_out[..., None]).unbind(-1)
+        a, b = torch.minimum(a, b), torch.maximum(a, b)
+        b, c = torch.minimum(b, c), torch.maximum(b, c)
+        a, b = torch.minimum(a, b), torch.maximum(a, b)
+        bounds = torch.stack([seg.t_in, a, b, c, seg.t_out], dim=-1)  # (R, K, 5)
         t_in, t_out = bounds[..., :-1], bounds[..., 1:]  # (R, K, 4)
         valid = seg.valid[..., None] & (t_out > t_in)
         t_in, t_out, valid = t_in.flatten(1), t_out.flatten(1), valid.flatten(1)

@@ -43,6 +43,7 @@ __all__ = [
     "VoxelLookup",
     "ray_intervals",
     "relocate_samples",
+    "sample_points",
     "sample_rays",
 ]
 
@@ -80,8 +81,7 @@ class RaySamples:
 
     t: (R', S) metres along the ray, ascending per row (padding repeats the last valid depth);
     valid: (R', S) bool, padding after the valid samples; level: (R', S) int64 (0 sparse, 1 dense, -1 padding);
-    voxel_id: (R', S) int64 (-1 padding); points: (R', S, 3) world metres, ``o + t d``, differentiable with
-    respect to the rays (the pose); ray_index: (R',) int64 row of each kept ray in the input batch;
+    voxel_id: (R', S) int64 (-1 padding); ray_index: (R',) int64 row of each kept ray in the input batch;
     delta: (R', S) metres of ray each sample stands for: the part of its run of touching intervals that is
     nearer to it than to any other kept sample (0 on padding); the quadrature weight that turns sums over
     samples of mixed steps (levels, thinning) into integrals along the ray.
@@ -92,7 +92,6 @@ class RaySamples:
     valid: torch.Tensor
     level: torch.Tensor
     voxel_id: torch.Tensor
-    points: torch.Tensor
     ray_index: torch.Tensor
     delta: torch.Tensor
 
@@ -236,30 +235,38 @@ def _grid_samples(
     count = torch.where(iv.valid, (j1 - j0).clamp_min(0), 0).to(torch.int64).flatten()
     interval = torch.repeat_interleave(torch.arange(r * k, device=u.device), count)
     first = torch.cumsum(count, 0) - count  # flat position of each interval's first candidate
-    m = (torch.arange(interval.numel(), device=u.device) - first[interval]).to(u.dtype)
+    run, lo, hi = _runs(iv)
+    # Per-interval values gathered to the samples in two passes (floats, integers), not one each.
+    reals = torch.stack([j0, step, iv.t_in, iv.t_out, lo, hi], dim=2).reshape(r * k, 6)[interval]
+    ints = torch.stack([first.view(r, k), iv.level, iv.voxel_id, run], dim=2).reshape(r * k, 4)
+    ints = ints[interval]
     row = interval // max(k, 1)
-    t = (j0.flatten()[interval] + m + u[row]) * step.flatten()[interval]
+    m = (torch.arange(interval.numel(), device=u.device) - ints[:, 0]).to(u.dtype)
+    t = (reals[:, 0] + m + u[row]) * reals[:, 1]
     # The grid arithmetic can round a candidate to just outside its interval.
-    ok = (t >= iv.t_in.flatten()[interval]) & (t < iv.t_out.flatten()[interval])
-    interval, row, t = interval[ok], row[ok], t[ok]
+    ok = (t >= reals[:, 2]) & (t < reals[:, 3])
+    if not bool(ok.all()):
+        row, t, reals, ints = row[ok], t[ok], reals[ok], ints[ok]
     per_row = torch.bincount(row, minlength=r)
     width = int(per_row.max()) if r else 0
     col = torch.arange(row.numel(), device=u.device) - (torch.cumsum(per_row, 0) - per_row)[row]
-    run, lo, hi = _runs(iv)
-    out = {"valid": torch.zeros((r, width), dtype=torch.bool, device=u.device)}
-    out["valid"][row, col] = True
-    per_sample = {
-        "t": t,
-        "level": iv.level.flatten()[interval],
-        "voxel_id": iv.voxel_id.flatten()[interval],
-        "run": run.flatten()[interval],
-        "run_lo": lo.flatten()[interval],
-        "run_hi": hi.flatten()[interval],
+    flat = row * width + col
+    valid = torch.zeros(r * width, dtype=torch.bool, device=u.device)
+    valid[flat] = True
+    out_reals = reals.new_zeros((r * width, 3)).index_copy_(
+        0, flat, torch.stack([t, reals[:, 4], reals[:, 5]], dim=1)
+    )
+    out_ints = ints.new_zeros((r * width, 3)).index_copy_(0, flat, ints[:, 1:])
+    out_reals, out_ints = out_reals.view(r, width, 3), out_ints.view(r, width, 3)
+    return {
+        "valid": valid.view(r, width),
+        "t": out_reals[..., 0],
+        "level": out_ints[..., 0],
+        "voxel_id": out_ints[..., 1],
+        "run": out_ints[..., 2],
+        "run_lo": out_reals[..., 1],
+        "run_hi": out_reals[..., 2],
     }
-    for name, x in per_sample.items():
-        out[name] = x.new_zeros((r, width))
-        out[name][row, col] = x
-    return out
 
 
 def _cell_lengths(
@@ -329,8 +336,15 @@ def sample_rays(
         t = torch.where(valid, g["t"], torch.gather(g["t"], 1, last))
         level = torch.where(valid, g["level"], -1)
         vid = torch.where(valid, g["voxel_id"], -1)
-    points = rays_o[keep, None, :] + t[..., None] * rays_d[keep, None, :]
-    return RaySamples(t, valid, level, vid, points, keep, delta)
+    return RaySamples(t, valid, level, vid, keep, delta)
+
+
+def sample_points(samples: RaySamples, rays_o: torch.Tensor, rays_d: torch.Tensor) -> torch.Tensor:
+    """The samples' points ``o + t d``: (R', S, 3) world metres (padding repeats the last valid
+    point), differentiable with respect to rays_o, rays_d: (R, 3) world metres and unit directions
+    of the batch the samples were drawn (or relocated) for."""
+    kept = samples.ray_index
+    return rays_o[kept, None, :] + samples.t[..., None] * rays_d[kept, None, :]
 
 
 def relocate_samples(
@@ -365,13 +379,11 @@ def relocate_samples(
         last = packed.sum(dim=1, keepdim=True) - 1
         t = torch.where(packed, g["t"], torch.gather(g["t"], 1, last))
         kept = kept[rows]
-    points = rays_o[kept, None, :] + t[..., None] * rays_d[kept, None, :]
     return RaySamples(
         t,
         packed,
         torch.where(packed, g["level"], -1),
         torch.where(packed, g["voxel_id"], -1),
-        points,
         kept,
         torch.where(packed, g["delta"], torch.zeros_like(t)),
     )

@@ -34,10 +34,21 @@ def downsample_depth(depth: torch.Tensor) -> torch.Tensor:
     four depths are valid and within _BLOCK_SPREAD of each other, else 0 (no averaging across a
     depth edge, which would invent a surface between two)."""
     h, w = depth.shape[0] // 2 * 2, depth.shape[1] // 2 * 2
-    blocks = depth[:h, :w].reshape(h // 2, 2, w // 2, 2)
-    lo, hi = blocks.amin(dim=(1, 3)), blocks.amax(dim=(1, 3))
+    # The four corners of the blocks as strided views: elementwise passes, where reductions over
+    # the (H/2, 2, W/2, 2) view's dims 1 and 3 cost 7x more.
+    a, b = depth[0:h:2, 0:w:2], depth[0:h:2, 1:w:2]
+    c, d = depth[1:h:2, 0:w:2], depth[1:h:2, 1:w:2]
+    lo = torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
+    hi = torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
     ok = (lo > 0) & (hi - lo <= _BLOCK_SPREAD * lo)
-    return torch.where(ok, blocks.mean(dim=(1, 3)), torch.zeros_like(lo))
+    return torch.where(ok, ((a + b) + (c + d)) / 4, torch.zeros_like(lo))
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Dot products of 3-vectors along the last dim: (..., 3), (..., 3) -> (...). Three products
+    summed in order, the sum(-1) of their product (3x faster than that reduction on CPU)."""
+    p = a * b
+    return p[..., 0] + p[..., 1] + p[..., 2]
 
 
 def vertex_normal_maps(depth: torch.Tensor, k: Intrinsics) -> torch.Tensor:
@@ -49,7 +60,7 @@ def vertex_normal_maps(depth: torch.Tensor, k: Intrinsics) -> torch.Tensor:
     dx = pts[1:-1, 2:] - pts[1:-1, :-2]
     dy = pts[2:, 1:-1] - pts[:-2, 1:-1]
     n = torch.linalg.cross(dx, dy)
-    n = n * torch.where((n * pts[1:-1, 1:-1]).sum(-1, keepdim=True) > 0, -1.0, 1.0)
+    n = n * torch.where(_dot(n, pts[1:-1, 1:-1])[..., None] > 0, -1.0, 1.0)
     length = n.norm(dim=-1, keepdim=True)
     normals[1:-1, 1:-1] = n / length.clamp_min(1e-12)
     d = depth > 0
@@ -92,11 +103,11 @@ def icp_step(
     hit = dst.reshape(h * w, 7)[(v.clamp(0, h - 1) * w + u.clamp(0, w - 1))]
     q, n = hit[:, :3], hit[:, 3:6]
     diff = x - q
-    ok = inside & (hit[:, 6] > 0) & ((diff * diff).sum(dim=1) < max_dist**2)
+    ok = inside & (hit[:, 6] > 0) & (_dot(diff, diff) < max_dist**2)
     count = int(ok.sum())
     if count < 6:
         return torch.zeros(6, dtype=T.dtype, device=T.device), count
-    r = (n * diff).sum(dim=1).double()
+    r = _dot(n, diff).double()
     # d r / d rho = n, d r / d phi = x x n, for x <- x + phi x x + rho
     jac = torch.cat([n, torch.linalg.cross(x, n)], dim=1).double()
     weight = torch.where(ok, (_HUBER_M / r.abs().clamp_min(1e-12)).clamp(max=1.0), 0.0)

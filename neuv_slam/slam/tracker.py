@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -98,6 +99,19 @@ def _reusable(
     return drawn[0] if float(dt + dr * pivot) <= limit else None
 
 
+def _first_rejected(
+    accept: Callable[[float, int], bool] | None, loss: torch.Tensor, rr: RayRender
+) -> bool:
+    """Whether a solver's start fails `accept`, given its first render: accept(loss, rays hitting
+    the map) as `Tracker._scores` scores a pose (loss inf where no ray hits); None accepts all.
+    The solver then returns None and the tracker starts again from another pose."""
+    if accept is None:
+        return False
+    hits = rr.kept.numel()
+    ok = hits > 0 and bool(torch.isfinite(loss))
+    return not accept(float(loss.detach()) if ok else float("inf"), hits)
+
+
 def motion_model(cfg: TrackingConfig) -> str:
     """tracking.motion with "auto" resolved: the paper's tracker starts from the last pose, Gauss-
     Newton from frame-to-frame odometry (and the last pose)."""
@@ -147,15 +161,17 @@ class Tracker:
                 scores = self._scores(nmap, frame, u, v, inits)
                 best = min(range(len(scores)), key=lambda i: scores[i][0])
                 guess, score = inits[best], scores[best]
-            c2w0, align_ms = guess, 0.0
-            if cfg.sdf_iters > 0:
-                t0 = time.perf_counter()
-                c2w0 = self._sdf_start(nmap, frame, u, v, guess, score)
-                align_ms = (time.perf_counter() - t0) * 1000
             # Rotate about the frame's median-depth point (see geometry.retract_pose).
             pivot = float(frame.depth[frame.valid].median())
             solve = self._adam if cfg.method == "paper" else self._gauss_newton
-            res = solve(nmap, frame, u, v, c2w0, pivot)
+            res, align_ms = None, 0.0
+            if cfg.sdf_iters > 0:
+                t0 = time.perf_counter()
+                aligned, accept = self._sdf_start(nmap, frame, u, v, guess, score)
+                align_ms = (time.perf_counter() - t0) * 1000
+                res = solve(nmap, frame, u, v, aligned, pivot, accept)
+            if res is None:
+                res = solve(nmap, frame, u, v, guess, pivot)
         if not torch.isfinite(res.c2w).all():
             raise RuntimeError(f"frame {frame.index}: tracking produced a non-finite pose")
         res.start = guess  # the guess it came from (slam.guard retries the others)
@@ -170,12 +186,14 @@ class Tracker:
         v: torch.Tensor,
         guess: torch.Tensor,
         score: tuple[float, int] | None,
-    ) -> torch.Tensor:
-        """The guess (4, 4) aligned to the map's SDF (slam.sdf_align, tracking.sdf_iters) if that
-        lowers the tracking loss on pixels (u, v) without losing rays off the map, else the guess;
-        score: the guess's `_scores`, if known. The alignment is cheap but unguarded, so the
-        rendering loss has the last word; the hits count too, since a pose whose rays leave the
-        map is scored on fewer, possibly easier, rays."""
+    ) -> tuple[torch.Tensor, Callable[[float, int], bool]]:
+        """The guess (4, 4) aligned to the map's SDF (slam.sdf_align, tracking.sdf_iters), and the
+        rule that keeps it: (loss, hits) of the aligned pose on pixels (u, v) -> whether it lowers
+        the tracking loss of the guess without losing rays off the map; score: the guess's
+        `_scores`, if known. The alignment is cheap but unguarded, so the rendering loss has the
+        last word; the hits count too, since a pose whose rays leave the map is scored on fewer,
+        possibly easier, rays. The solver's first iteration renders the aligned pose anyway, so
+        it applies the rule there (no render of its own)."""
         cfg, k = self.cfg, frame.intrinsics
         pu, pv = sample_pixels(frame.valid, cfg.sdf_points, 0, self.gen)
         pts = backproject_pixels(pu, pv, frame.depth[pv, pu], k.fx, k.fy, k.cx, k.cy)
@@ -183,9 +201,8 @@ class Tracker:
         aligned = align_to_sdf(
             nmap.hmv, nmap.field, pts, guess, cfg.sdf_iters, band, SDF_HUBER_M, cfg.early_stop
         )
-        ((loss_a, hits_a),) = self._scores(nmap, frame, u, v, aligned[None])
         loss_g, hits_g = score or self._scores(nmap, frame, u, v, guess[None])[0]
-        return aligned if loss_a < loss_g and hits_a >= SDF_MIN_HITS * hits_g else guess
+        return aligned, lambda loss, hits: loss < loss_g and hits >= SDF_MIN_HITS * hits_g
 
     def _adam(
         self,
@@ -195,8 +212,10 @@ class Tracker:
         v: torch.Tensor,
         c2w0: torch.Tensor,
         pivot: float,
-    ) -> TrackResult:
-        """The paper's tracker: Adam on the twist from c2w0 (4, 4), the lowest-loss pose kept."""
+        accept: Callable[[float, int], bool] | None = None,
+    ) -> TrackResult | None:
+        """The paper's tracker: Adam on the twist from c2w0 (4, 4), the lowest-loss pose kept.
+        accept: see `_first_rejected`."""
         cfg = self.cfg
         # Translation (metres) and rotation (radians) get their own rates: Adam's first steps are
         # ~lr in every coordinate, and a rotation step moves a point by lr x its distance from the
@@ -221,6 +240,8 @@ class Tracker:
             c2w = retract_pose(c2w0, xi, pivot)
             rays = make_rays(frame, u, v, c2w)
             loss, parts, rr = nmap.ray_loss(rays, self.loss_cfg, outlier_factor=cfg.outlier_factor)
+            if it == 1 and _first_rejected(accept, loss, rr):
+                return None
             if rr.kept.numel() == 0:  # e.g. a covered lens: nothing to track against
                 return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
             best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays)
@@ -240,11 +261,12 @@ class Tracker:
         v: torch.Tensor,
         c2w0: torch.Tensor,
         pivot: float,
-    ) -> TrackResult:
+        accept: Callable[[float, int], bool] | None = None,
+    ) -> TrackResult | None:
         """Levenberg-Marquardt from c2w0 (4, 4) (slam.gauss_newton): a step that raises the loss
         is undone and retried with more damping, one that lowers it relaxes the damping. The rays
         keep their samples, moved with the camera, until the pose is tracking.resample_m away
-        from where they were drawn."""
+        from where they were drawn. accept: see `_first_rejected`."""
         cfg = self.cfg
         best = _Best(c2w0.clone())
         damping, step, c2w = cfg.damping, None, c2w0
@@ -262,6 +284,8 @@ class Tracker:
             loss, parts, rr = nmap.ray_loss(
                 rays, self.loss_cfg, outlier_factor=cfg.outlier_factor, per_ray=True, moved=moved
             )
+            if it == 1 and _first_rejected(accept, loss, rr):
+                return None
             if moved is None:
                 drawn = (rr.samples, c2w)
             if rr.kept.numel() == 0:
