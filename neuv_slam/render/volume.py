@@ -273,13 +273,16 @@ def render_samples(
     of the decoder's cost. Returns (RenderOut, sdf (R', S) metres, 0 on padding).
     """
     kept, valid, t = samples.ray_index, samples.valid, samples.t
-    o = rays_o[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
-    d = rays_d[kept][:, None, :].expand(-1, t.shape[1], -1)[valid]
-    points = o + t[valid][:, None] * d
-    level, vid = samples.level[valid], samples.voxel_id[valid]
+    # The valid entries' (row, column) once, for every gather and scatter below (a boolean mask
+    # would be turned into them again at each use).
+    at = torch.nonzero(valid, as_tuple=True)
+    o = rays_o[kept][:, None, :].expand(-1, t.shape[1], -1)[at]
+    d = rays_d[kept][:, None, :].expand(-1, t.shape[1], -1)[at]
+    points = o + t[at][:, None] * d
+    level, vid = samples.level[at], samples.voxel_id[at]
     ids, rows = corner_ids(hmv, field, level, vid)
     uvw = hmv.local_coords(points, level, vid)
-    sdf = t.new_zeros(t.shape).index_put((valid,), field.query_sdf(ids, uvw, rows))
+    sdf = t.new_zeros(t.shape).index_put(at, field.query_sdf(ids, uvw, rows))
     colour, crossing = valid, None
     if surface_band is not None:
         crossing = first_crossing(sdf, t, valid)  # render_rays' band needs it too
@@ -291,10 +294,10 @@ def render_samples(
             t - half <= (t_cross + surface_band)[:, None]
         )
         colour = valid & (near_band | ~found[:, None])
-    pick = colour[valid]
+    pick = colour[at]
     rgb_valid = t.new_zeros(pick.shape[0], 3)
     rgb_valid[pick] = field.query_color(ids[pick], uvw[pick], rows)
-    rgb = t.new_zeros(*t.shape, 3).index_put((valid,), rgb_valid)
+    rgb = t.new_zeros(*t.shape, 3).index_put(at, rgb_valid)
     out = render_rays(
         sdf,
         rgb,
