@@ -264,23 +264,28 @@ def test_samples_are_drawn_anew_once_the_pose_moved_resample_m(fitted, monkeypat
     assert 1 < counts[0.01][0] < 8 and sum(counts[0.01]) == 8
 
 
-def test_the_sdf_stage_start_is_kept_only_when_it_lowers_the_loss(fitted, monkeypatch):
+@pytest.mark.parametrize("method", ["gauss_newton", "paper"])
+def test_the_sdf_stage_start_is_kept_only_when_it_lowers_the_loss(fitted, monkeypatch, method):
     """tracking.sdf_iters: the rendering stage starts from the aligned pose when its tracking loss
-    is lower than the guess's, else from the guess; the result names the guess as its start."""
+    is lower than the guess's, else from the guess (the solver judges its first render and hands
+    back); the result names the guess as its start."""
     import neuv_slam.slam.tracker as tracker_module
 
     system, frame = fitted
     guess = frame.c2w_gt @ perturbation(1.0)
-    cfg = dataclasses.replace(system.cfg.tracking, method="gauss_newton", iters=1, sdf_iters=3)
+    cfg = dataclasses.replace(system.cfg.tracking, method=method, iters=1, sdf_iters=3)
 
     def track(aligned, **kw):
         monkeypatch.setattr(tracker_module, "align_to_sdf", lambda *a, **k: aligned)
         c = dataclasses.replace(cfg, **kw)
         return Tracker(c, system.cfg.loss, seed=0).track(system.nmap, frame, guess)
 
-    good = track(frame.c2w_gt)  # one iteration: the result is its start
-    assert torch.equal(good.c2w, frame.c2w_gt) and torch.equal(good.start, guess)
+    # One iteration: the result is its start (Adam's is its start retracted by a zero twist).
+    good = track(frame.c2w_gt)
+    torch.testing.assert_close(good.c2w, frame.c2w_gt, rtol=0, atol=1e-6)
+    assert torch.equal(good.start, guess)
     off = se3_exp(torch.tensor([0.0, 0.3, 0.0, 0.0, 0.0, 0.0])) @ frame.c2w_gt
     bad = track(off)
-    assert torch.equal(bad.c2w, guess) and torch.equal(bad.start, guess)
+    torch.testing.assert_close(bad.c2w, guess, rtol=0, atol=1e-6)
+    assert torch.equal(bad.start, guess)
     assert torch.equal(bad.c2w, track(off, sdf_iters=0).c2w)

@@ -29,7 +29,6 @@ __all__ = [
     "lattice_segments",
     "pack_valid",
     "split_segments",
-    "traverse_lattice",
 ]
 
 
@@ -125,17 +124,6 @@ def lattice_segments(
     check_rays(rays_o, rays_d, near, far)
     if not cell > 0:
         raise ValueError(f"lattice_segments: cell must be > 0 metres, got {cell}")
-    return traverse_lattice(rays_o, rays_d, near, far, cell)
-
-
-def traverse_lattice(
-    rays_o: torch.Tensor,
-    rays_d: torch.Tensor,
-    near: torch.Tensor,
-    far: torch.Tensor,
-    cell: float,
-) -> LatticeSegments:
-    """``lattice_segments`` without its checks of the inputs, for callers that made them."""
     with torch.no_grad():
         o, d = rays_o.detach(), rays_d.detach()
         near = near.detach().to(o.dtype)

@@ -31,10 +31,9 @@ import torch
 
 from neuv_slam.render.raycast import (
     LatticeSegments,
-    check_rays,
+    lattice_segments,
     pack_valid,
     split_segments,
-    traverse_lattice,
 )
 
 __all__ = [
@@ -176,21 +175,9 @@ def ray_intervals(
     along the ray; a sparse voxel partly covered by dense voxels yields one interval per uncovered part.
     Discrete (no gradient).
     """
-    check_rays(rays_o, rays_d, near, far)
-    return _intervals(hmv, rays_o, rays_d, near, far)
-
-
-def _intervals(
-    hmv: VoxelLookup,
-    rays_o: torch.Tensor,
-    rays_d: torch.Tensor,
-    near: torch.Tensor,
-    far: torch.Tensor,
-) -> RayIntervals:
-    """``ray_intervals`` of rays already checked (check_rays)."""
     with torch.no_grad():
         o, d = rays_o.detach(), rays_d.detach()
-        coarse = traverse_lattice(o, d, near, far, hmv.voxel_size)
+        coarse = lattice_segments(o, d, near, far, hmv.voxel_size)  # checks the rays
         flat = torch.nonzero(coarse.valid.reshape(-1)).squeeze(1)
         occupied = torch.zeros_like(coarse.valid)
         hit = hmv.coarse_occupied(coarse.keys.reshape(-1, 3)[flat]).to(occupied.device)
@@ -322,14 +309,13 @@ def sample_rays(
     fixed offset 0.5.
     Returns RaySamples of the rays with at least one sample (R' <= R rows, S <= max_samples columns).
     """
-    check_rays(rays_o, rays_d, near, far)
     if not step_size > 0:
         raise ValueError(f"sample_rays: step_size must be > 0, got {step_size}")
     if max_samples < 1:
         raise ValueError(f"sample_rays: max_samples must be >= 1, got {max_samples}")
     device, dtype = rays_o.device, rays_o.dtype
     with torch.no_grad():
-        iv = _intervals(hmv, rays_o, rays_d, near, far)
+        iv = ray_intervals(hmv, rays_o, rays_d, near, far)  # checks the rays
         r = rays_o.shape[0]
         if jitter is None:
             u = torch.full((r,), 0.5, dtype=dtype, device=device)

@@ -45,8 +45,9 @@ def downsample_depth(depth: torch.Tensor) -> torch.Tensor:
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Dot products of 3-vectors along the last dim: (..., 3), (..., 3) -> (...). Three products
-    summed in order, the sum(-1) of their product (3x faster than that reduction on CPU)."""
+    """Dot products of 3-vectors along the last dim: (..., 3), (..., 3) -> (...), as three
+    products added in order (the values of (a * b).sum(-1) on every image pair tried, and 3x
+    faster than that reduction on CPU)."""
     p = a * b
     return p[..., 0] + p[..., 1] + p[..., 2]
 
