@@ -117,6 +117,9 @@ def main() -> None:
         if not (trees[t] / "neuv_slam").is_dir():
             parser.error(f"{trees[t]}: not a source tree (no neuv_slam/)")
     out = args.out.resolve()
+    taken = [run_name(w, r) for w, r in schedule(args.rounds) if (out / run_name(w, r)).exists()]
+    if taken:
+        parser.error(f"{out}: already holds {', '.join(taken)}; give a new --out")
     out.mkdir(parents=True, exist_ok=True)
     for who, rnd in schedule(args.rounds):
         folder = out / run_name(who, rnd)

@@ -113,3 +113,13 @@ def test_a_failing_run_stops_with_its_log(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
     assert done.returncode == 1
     assert "old1 failed (3)" in done.stderr and "old1.log" in done.stderr
+
+
+def test_an_out_folder_with_runs_in_it_is_refused(tmp_path):
+    old, new = _stub_tree(tmp_path / "old", 1.0), _stub_tree(tmp_path / "new", 2.0)
+    (tmp_path / "out" / "new1").mkdir(parents=True)
+    cmd = [sys.executable, str(REPO / "scripts/bench_compare.py"), str(old), str(new)]
+    cmd += ["--out", str(tmp_path / "out"), "--", "configs/x.yaml"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 2 and "already holds new1" in done.stderr
+    assert not (tmp_path / "out" / "peer0").exists()
