@@ -99,17 +99,20 @@ def _reusable(
     return drawn[0] if float(dt + dr * pivot) <= limit else None
 
 
+def _score(loss: torch.Tensor, rr: RayRender) -> tuple[float, int]:
+    """A pose's (tracking loss, rays hitting the map) from its render; the loss is inf where no
+    ray hits or it is not finite."""
+    hits = rr.kept.numel()
+    ok = hits > 0 and bool(torch.isfinite(loss))
+    return (float(loss.detach()) if ok else float("inf")), hits
+
+
 def _first_rejected(
     accept: Callable[[float, int], bool] | None, loss: torch.Tensor, rr: RayRender
 ) -> bool:
-    """Whether a solver's start fails `accept`, given its first render: accept(loss, rays hitting
-    the map) as `Tracker._scores` scores a pose (loss inf where no ray hits); None accepts all.
+    """Whether a solver's start fails `accept`(`_score` of its first render); None accepts all.
     The solver then returns None and the tracker starts again from another pose."""
-    if accept is None:
-        return False
-    hits = rr.kept.numel()
-    ok = hits > 0 and bool(torch.isfinite(loss))
-    return not accept(float(loss.detach()) if ok else float("inf"), hits)
+    return accept is not None and not accept(*_score(loss, rr))
 
 
 def motion_model(cfg: TrackingConfig) -> str:
@@ -329,7 +332,5 @@ class Tracker:
                     self.loss_cfg,
                     outlier_factor=self.cfg.outlier_factor,
                 )
-                hits = rr.kept.numel()
-                ok = hits > 0 and bool(torch.isfinite(loss))
-                scores.append((float(loss) if ok else float("inf"), hits))
+                scores.append(_score(loss, rr))
         return scores
