@@ -121,9 +121,9 @@ def one_step(m, field, optimizers, frame, k, n_rays: int, g: torch.Generator) ->
     start = time.perf_counter()
     s = sample_rays(m, rays_o, rays_d, near, t_gt + FAR_MARGIN, jitter=g)
     sampled = time.perf_counter()
-    out, sdf = render_samples(m, field, s, rays_o, rays_d, TRUNCATION)
+    out, sdf, at = render_samples(m, field, s, rays_o, rays_d, TRUNCATION)
     loss, _ = total_loss(
-        out, sdf, s.t, s.valid, rgb[v, u][s.ray_index], t_gt[s.ray_index], TRUNCATION, LossWeights()
+        out, sdf, s.t[at], at[0], rgb[v, u][s.ray_index], t_gt[s.ray_index], TRUNCATION, LossWeights()
     )
     forward = time.perf_counter()
     loss.backward()

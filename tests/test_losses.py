@@ -31,39 +31,49 @@ def _samples():
     return sdf, t, valid, depth_gt
 
 
+def _pk(sdf, t, valid):
+    """The packed samples (sdf, t, ray) (N,) the losses take, from the padded (R, S) layout."""
+    ray, col = torch.nonzero(valid, as_tuple=True)
+    return sdf[ray, col], t[ray, col], ray
+
+
 def test_sdf_loss_by_hand():
     sdf, t, valid, depth_gt = _samples()
     # Ray 0 band (|1 - t| < 0.1): t = 0.95 (target 0.05, s 0.02), 1.05 (target -0.05, s -0.1).
     ray0 = ((0.02 - 0.05) ** 2 + (-0.1 + 0.05) ** 2) / 2
     # Ray 1 band (|2 - t| < 0.1): t = 1.95 (0.05 vs 0.0), 2.05 (-0.05 vs -0.05); 1.85 is out.
     ray1 = ((0.0 - 0.05) ** 2 + 0.0) / 2
-    got = sdf_loss(sdf, t, valid, depth_gt, ST)
+    got = sdf_loss(*_pk(sdf, t, valid), depth_gt, ST)
     assert math.isclose(float(got), (ray0 + ray1) / 2, rel_tol=1e-12)
     # A ray with valid depth but no band sample still counts in |R| (the paper's 1/|R|).
     t2 = t.clone()
     t2[1] = torch.tensor([0.2, 0.3, 0.4, 0.5])
-    assert math.isclose(float(sdf_loss(sdf, t2, valid, depth_gt, ST)), ray0 / 2, rel_tol=1e-12)
+    assert math.isclose(
+        float(sdf_loss(*_pk(sdf, t2, valid), depth_gt, ST)), ray0 / 2, rel_tol=1e-12
+    )
 
 
 def test_free_space_loss_by_hand():
     sdf, t, valid, depth_gt = _samples()
     # In front of the band (t < gt - 0.1): ray 0 t = 0.5 (s 0.3); ray 1 t = 1.0 (0.2), 1.85 (0.1).
     expect = ((0.3 - ST) ** 2 + (0.2 - ST) ** 2 + (0.1 - ST) ** 2) / 3
-    assert math.isclose(float(free_space_loss(sdf, t, valid, depth_gt, ST)), expect, rel_tol=1e-12)
+    assert math.isclose(
+        float(free_space_loss(*_pk(sdf, t, valid), depth_gt, ST)), expect, rel_tol=1e-12
+    )
 
 
 def test_invalid_depth_and_masked_rays_contribute_nothing():
     sdf, t, valid, depth_gt = _samples()
-    only0 = sdf_loss(sdf[:1], t[:1], valid[:1], depth_gt[:1], ST)
-    fs0 = free_space_loss(sdf[:1], t[:1], valid[:1], depth_gt[:1], ST)
+    only0 = sdf_loss(*_pk(sdf[:1], t[:1], valid[:1]), depth_gt[:1], ST)
+    fs0 = free_space_loss(*_pk(sdf[:1], t[:1], valid[:1]), depth_gt[:1], ST)
     for gt, mask in (
         (torch.tensor([1.0, 0.0], dtype=F64), None),
         (depth_gt, torch.tensor([True, False])),
     ):
         sdf2 = sdf.clone()
         sdf2[1] = float("nan")  # whatever the masked ray holds, it must not leak in
-        assert math.isclose(float(sdf_loss(sdf2, t, valid, gt, ST, mask)), float(only0))
-        assert math.isclose(float(free_space_loss(sdf2, t, valid, gt, ST, mask)), float(fs0))
+        assert math.isclose(float(sdf_loss(*_pk(sdf2, t, valid), gt, ST, mask)), float(only0))
+        assert math.isclose(float(free_space_loss(*_pk(sdf2, t, valid), gt, ST, mask)), float(fs0))
     d = torch.tensor([1.1, 5.0], dtype=F64)
     assert math.isclose(float(depth_l1(d, torch.tensor([1.0, 0.0], dtype=F64))), 0.1, rel_tol=1e-9)
     c = torch.tensor([[0.5, 0.5, 0.5], [float("nan")] * 3], dtype=F64)
@@ -77,7 +87,7 @@ def test_empty_terms_are_zero_with_a_graph():
     sdf, t, valid, _ = _samples()
     sdf.requires_grad_(True)
     gt = torch.zeros(2, dtype=F64)
-    loss = sdf_loss(sdf, t, valid, gt, ST) + free_space_loss(sdf, t, valid, gt, ST)
+    loss = sdf_loss(*_pk(sdf, t, valid), gt, ST) + free_space_loss(*_pk(sdf, t, valid), gt, ST)
     assert float(loss.detach()) == 0.0
     loss.backward()
     assert bool((sdf.grad == 0).all())
@@ -92,10 +102,12 @@ def test_total_loss_weights_parts_and_gradients():
     render = RenderOut(depth, color, torch.zeros(2, 4, dtype=F64), torch.ones(2, dtype=F64), ok)
     color_gt = torch.tensor([[0.2, 0.5, 0.8], [1.0, 1.0, 1.0]], dtype=F64)
     w = LossWeights(rgb=0.5, depth=1.0, sdf=5000.0, free_space=10.0)
-    loss, parts = total_loss(render, sdf, t, valid, color_gt, depth_gt, ST, w)
+    loss, parts = total_loss(render, *_pk(sdf, t, valid), color_gt, depth_gt, ST, w)
     assert math.isclose(float(parts["rgb"]), 0.2, rel_tol=1e-12)
     assert math.isclose(float(parts["depth"]), 0.02, rel_tol=1e-9)
-    assert math.isclose(float(parts["sdf"]), float(sdf_loss(sdf, t, valid, depth_gt, ST).detach()))
+    assert math.isclose(
+        float(parts["sdf"]), float(sdf_loss(*_pk(sdf, t, valid), depth_gt, ST).detach())
+    )
     expect = 0.5 * 0.2 + 0.02 + 5000 * parts["sdf"] + 10 * parts["free_space"]
     assert math.isclose(float(loss.detach()), float(expect), rel_tol=1e-12)
     assert not any(p.requires_grad for p in parts.values())
@@ -124,16 +136,14 @@ def test_depth_noise_weights_by_hand():
     assert math.isclose(float(got), (1.6 * 0.02 + 0.4 * 0.1) / 2, rel_tol=1e-9)
     ray0 = ((0.02 - 0.05) ** 2 + (-0.1 + 0.05) ** 2) / 2
     ray1 = ((0.0 - 0.05) ** 2 + 0.0) / 2
-    got = sdf_loss(sdf, t, valid, depth_gt, ST, ray_weight=w)
+    got = sdf_loss(*_pk(sdf, t, valid), depth_gt, ST, ray_weight=w)
     assert math.isclose(float(got), (1.6 * ray0 + 0.4 * ray1) / 2, rel_tol=1e-12)
     # total_loss applies the same weights to both terms.
     ok = torch.ones(2, dtype=torch.bool)
     render = RenderOut(depth, torch.zeros(2, 3, dtype=F64), torch.zeros(2, 4, dtype=F64), ok, ok)
     _, parts = total_loss(
         render,
-        sdf,
-        t,
-        valid,
+        *_pk(sdf, t, valid),
         torch.zeros(2, 3, dtype=F64),
         depth_gt,
         ST,
@@ -150,7 +160,9 @@ def test_gradients_match_finite_differences():
     sdf.requires_grad_(True)
 
     def f(x):
-        return sdf_loss(x, t, valid, depth_gt, ST) + free_space_loss(x, t, valid, depth_gt, ST)
+        return sdf_loss(*_pk(x, t, valid), depth_gt, ST) + free_space_loss(
+            *_pk(x, t, valid), depth_gt, ST
+        )
 
     assert torch.autograd.gradcheck(f, (sdf,))
 
@@ -158,9 +170,14 @@ def test_gradients_match_finite_differences():
 def test_bad_input_raises():
     sdf, t, valid, depth_gt = _samples()
     with pytest.raises(ValueError, match="depth_gt"):
-        sdf_loss(sdf, t, valid, depth_gt[:1], ST)
+        sdf_loss(*_pk(sdf, t, valid), depth_gt[:, None], ST)
+    packed = _pk(sdf, t, valid)
+    with pytest.raises(ValueError, match=r"equal \(N,\)"):
+        sdf_loss(packed[0], packed[1][:-1], packed[2], depth_gt, ST)
+    with pytest.raises(ValueError, match="int64"):
+        free_space_loss(packed[0], packed[1], packed[2].int(), depth_gt, ST)
     with pytest.raises(ValueError, match="mask"):
-        sdf_loss(sdf, t, valid, depth_gt, ST, torch.tensor([1, 0]))
+        sdf_loss(*_pk(sdf, t, valid), depth_gt, ST, torch.tensor([1, 0]))
     with pytest.raises(ValueError, match=r"\(R, 3\)"):
         color_l1(torch.zeros(2, 2), torch.zeros(2, 2))
     with pytest.raises(ValueError, match=r"color_mse: .*\(R, 3\)"):
@@ -174,7 +191,7 @@ def test_total_loss_colour_norm():
     render = RenderOut(depth_gt, color, torch.zeros(2, 4, dtype=F64), torch.ones(2, dtype=F64), ok)
     color_gt = torch.tensor([[0.2, 0.5, 0.8], [1.0, 1.0, 1.0]], dtype=F64)
     loss, parts = total_loss(
-        render, sdf, t, valid, color_gt, depth_gt, ST, LossWeights(rgb=2.0, color_norm="mse")
+        render, *_pk(sdf, t, valid), color_gt, depth_gt, ST, LossWeights(rgb=2.0, color_norm="mse")
     )
     assert math.isclose(float(parts["rgb"]), 0.06, rel_tol=1e-12)
     loss.backward()
@@ -182,7 +199,9 @@ def test_total_loss_colour_norm():
     expect = torch.tensor([[0.4, 0.0, -0.4], [0.0, 0.0, 0.0]], dtype=F64)
     torch.testing.assert_close(color.grad, expect)
     with pytest.raises(ValueError, match="color_norm"):
-        total_loss(render, sdf, t, valid, color_gt, depth_gt, ST, LossWeights(color_norm="l3"))
+        total_loss(
+            render, *_pk(sdf, t, valid), color_gt, depth_gt, ST, LossWeights(color_norm="l3")
+        )
 
 
 @pytest.mark.parametrize("color_norm", ["l1", "mse"])
@@ -206,7 +225,7 @@ def test_ray_losses_are_each_rays_share_of_total_loss(color_norm, power):
     color_gt = torch.rand(r, 3, generator=gen, dtype=F64)
     mask = torch.tensor([True, True, True, True, False, True, True])
     w = LossWeights(depth_noise_power=power, color_norm=color_norm)
-    args = (render, sdf, t, valid, color_gt, depth_gt, ST, w)
+    args = (render, *_pk(sdf, t, valid), color_gt, depth_gt, ST, w)
     loss, _ = total_loss(*args, mask=mask)
     shares = ray_losses(*args, mask=mask)
     assert shares.shape == (r,) and float(shares[4].detach()) == 0.0

@@ -10,7 +10,14 @@ import torch
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.map import HashMV
 from neuv_slam.render.sampling import sample_points, sample_rays
-from neuv_slam.render.volume import first_crossing, render_rays, render_samples, sdf_weights
+from neuv_slam.render.volume import (
+    first_crossing,
+    first_crossing_packed,
+    render_packed,
+    render_rays,
+    render_samples,
+    sdf_weights,
+)
 
 F64 = torch.float64
 
@@ -136,6 +143,20 @@ def test_first_crossing_matches_a_loop():
             assert math.isclose(float(t_cross[r]), float(z), rel_tol=1e-12)
 
 
+def test_packed_crossing_never_pairs_samples_of_two_rays():
+    """Ray 0 ends in front of a surface (last sample +), ray 1 starts behind one (first sample -):
+    adjacent in the packed list, they must not make a crossing; ray 2 has no sample at all."""
+    sdf = torch.tensor([0.3, 0.2, -0.1, -0.2, 0.4, -0.3], dtype=F64)
+    t = torch.tensor([1.0, 1.1, 2.0, 2.1, 3.0, 3.1], dtype=F64)
+    ray = torch.tensor([0, 0, 1, 1, 3, 3])
+    t_cross, found = first_crossing_packed(sdf, t, ray, 4)
+    assert found.tolist() == [False, False, False, True]
+    assert math.isclose(float(t_cross[3]), 3.0 + 0.1 * 0.4 / 0.7, rel_tol=1e-12)
+    assert t_cross[:3].tolist() == [0.0, 0.0, 0.0]
+    out = render_packed(sdf, torch.ones(6, 3, dtype=F64), t, ray, 4, 0.05, surface_band=0.1)
+    assert out.ok.tolist() == [True, True, False, True] and float(out.depth[2]) == 0.0
+
+
 @pytest.mark.parametrize("use_delta", [False, True])
 def test_precomputed_crossing_gives_the_identical_render(use_delta):
     """render_rays(crossing=first_crossing(...)) is bit for bit the render that finds it itself, with
@@ -253,8 +274,9 @@ def test_plane_depth_through_the_voxel_field(plane_maps, deg):
     o, d, near, far = _plane_rays(basis, deg, 64, seed=deg + 2)
     o, d = o.float().requires_grad_(True), d.float()
     s = sample_rays(m, o.detach(), d, near.float(), far.float())
-    out, sdf = render_samples(m, field, s, o, d, 0.02)
-    assert sdf.dtype == torch.float32 and sdf.shape == s.t.shape
+    out, sdf, at = render_samples(m, field, s, o, d, 0.02)
+    assert sdf.dtype == torch.float32 and sdf.shape == (int(s.valid.sum()),)
+    assert torch.equal(s.valid.nonzero(), torch.stack(at, dim=1))
     assert float((out.depth.detach() - DIST).abs().max()) < 5e-3
     out.depth.sum().backward()
     assert field.sdf_raw.grad is not None and bool(torch.isfinite(field.sdf_raw.grad).all())
@@ -273,7 +295,7 @@ def test_render_samples_equals_the_field_queried_everywhere(plane_maps, band):
     o, d, near, far = _plane_rays(basis, 30, 64, seed=7)
     o, d = o.float(), d.float()
     s = sample_rays(m, o, d, near.float(), far.float())
-    out, sdf = render_samples(m, field, s, o, d, 0.02, band)
+    out, sdf, at = render_samples(m, field, s, o, d, 0.02, band)
 
     v = s.valid
     points = o[s.ray_index][:, None] + s.t[..., None] * d[s.ray_index][:, None]
@@ -282,7 +304,7 @@ def test_render_samples_equals_the_field_queried_everywhere(plane_maps, band):
     ref_sdf = torch.zeros_like(s.t).index_put((v,), field.query_sdf(vid, uvw))
     ref_rgb = torch.zeros(*s.t.shape, 3).index_put((v,), field.query_color(vid, uvw))
     ref = render_rays(ref_sdf, ref_rgb, s.t, v, 0.02, s.delta, surface_band=band)
-    torch.testing.assert_close(sdf, ref_sdf)
+    torch.testing.assert_close(torch.zeros_like(s.t).index_put(at, sdf), ref_sdf)
     torch.testing.assert_close(out.depth, ref.depth)
     torch.testing.assert_close(out.color, ref.color)
     assert torch.equal(out.ok, ref.ok)

@@ -2,7 +2,8 @@
 
 Every distance is along the unit ray (docs/conventions.md, section 1): the observed ``depth_gt`` of a ray is
 its z-depth divided by ``z_per_t``, 0 where the sensor gave none. Rays are those kept by the sampler
-(``RaySamples.ray_index`` selects their observations). A ray ``mask`` (R,) bool removes rays from every term;
+(``RaySamples.ray_index`` selects their observations); their samples come packed (``render.volume``'s
+``packed_index``): per-sample values (N,) and ``ray`` (N,) int64, the ray of each. A ray ``mask`` (R,) bool removes rays from every term;
 rays with invalid depth are also removed from the depth, SDF and free-space terms.
 
 - colour: mean over rays and channels of |C - C_gt| (Vox-Fusion's mean, so its weight 0.5 keeps its meaning),
@@ -25,7 +26,7 @@ from typing import Literal
 
 import torch
 
-from neuv_slam.render.volume import RenderOut
+from neuv_slam.render.volume import RenderOut, ray_sum
 
 __all__ = [
     "LossWeights",
@@ -72,38 +73,40 @@ def _masked_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 
 def _sdf_band(
     t: torch.Tensor,
-    valid: torch.Tensor,
+    ray: torch.Tensor,
     depth_gt: torch.Tensor,
     truncation: float,
     rays: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The SDF targets depth_gt - t (R, S) and the samples inside the truncation band (R, S) bool
+    """The SDF targets depth_gt - t (N,) and the samples inside the truncation band (N,) bool
     of the rays `rays` (R,) bool."""
-    target = depth_gt[:, None] - t
-    return target, valid & rays[:, None] & (target.abs() < truncation)
+    target = depth_gt[ray] - t
+    return target, rays[ray] & (target.abs() < truncation)
 
 
 def _in_front(
     t: torch.Tensor,
-    valid: torch.Tensor,
+    ray: torch.Tensor,
     depth_gt: torch.Tensor,
     truncation: float,
     rays: torch.Tensor,
 ) -> torch.Tensor:
-    """The samples (R, S) bool of the rays `rays` (R,) bool in front of the truncation band."""
-    return valid & rays[:, None] & (t < depth_gt[:, None] - truncation)
+    """The samples (N,) bool of the rays `rays` (R,) bool in front of the truncation band."""
+    return rays[ray] & (t < depth_gt[ray] - truncation)
 
 
 def _check_samples(
-    sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor, depth_gt: torch.Tensor
+    sdf: torch.Tensor, t: torch.Tensor, ray: torch.Tensor, depth_gt: torch.Tensor
 ) -> None:
-    if sdf.dim() != 2 or t.shape != sdf.shape or valid.shape != sdf.shape:
+    if sdf.dim() != 1 or t.shape != sdf.shape or ray.shape != sdf.shape:
         raise ValueError(
-            f"losses: sdf, t, valid must be equal (R, S), got {tuple(sdf.shape)}, {tuple(t.shape)}, "
-            f"{tuple(valid.shape)}"
+            f"losses: sdf, t, ray must be equal (N,), got {tuple(sdf.shape)}, {tuple(t.shape)}, "
+            f"{tuple(ray.shape)}"
         )
-    if depth_gt.shape != (sdf.shape[0],):
-        raise ValueError(f"losses: depth_gt must be ({sdf.shape[0]},), got {tuple(depth_gt.shape)}")
+    if ray.dtype != torch.int64:
+        raise ValueError(f"losses: ray must be int64, got {ray.dtype}")
+    if depth_gt.dim() != 1:
+        raise ValueError(f"losses: depth_gt must be (R,), got {tuple(depth_gt.shape)}")
 
 
 def _check_colors(color: torch.Tensor, color_gt: torch.Tensor, name: str) -> None:
@@ -172,7 +175,7 @@ def depth_l1(
 def sdf_loss(
     sdf: torch.Tensor,
     t: torch.Tensor,
-    valid: torch.Tensor,
+    ray: torch.Tensor,
     depth_gt: torch.Tensor,
     truncation: float,
     mask: torch.Tensor | None = None,
@@ -180,15 +183,16 @@ def sdf_loss(
 ) -> torch.Tensor:
     """SDF against the observed distance inside the truncation band (the paper's per-ray mean, see above).
 
-    sdf, t: (R, S) metres; valid: (R, S) bool; depth_gt: (R,) metres along the ray, 0 = invalid;
-    truncation: st metres; mask: (R,) bool or None; ray_weight: (R,) or None (all 1), multiplies each
-    ray's mean. Returns () m^2.
+    sdf, t: (N,) metres, packed samples; ray: (N,) int64 their rays; depth_gt: (R,) metres along the
+    ray, 0 = invalid; truncation: st metres; mask: (R,) bool or None; ray_weight: (R,) or None (all
+    1), multiplies each ray's mean. Returns () m^2.
     """
-    _check_samples(sdf, t, valid, depth_gt)
-    rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
-    target, band = _sdf_band(t, valid, depth_gt, truncation, rays)
+    _check_samples(sdf, t, ray, depth_gt)
+    n_rays = depth_gt.shape[0]
+    rays = _ray_mask(mask, n_rays, sdf.device) & (depth_gt > 0)
+    target, band = _sdf_band(t, ray, depth_gt, truncation, rays)
     sq = torch.where(band, (sdf - target) ** 2, torch.zeros_like(sdf))
-    per_ray = sq.sum(dim=1) / band.sum(dim=1).clamp_min(1)
+    per_ray = ray_sum(sq, ray, n_rays) / ray_sum(band.to(sdf.dtype), ray, n_rays).clamp_min(1)
     if ray_weight is not None:
         per_ray = per_ray * ray_weight
     return per_ray.sum() / rays.sum().clamp_min(1)
@@ -197,7 +201,7 @@ def sdf_loss(
 def free_space_loss(
     sdf: torch.Tensor,
     t: torch.Tensor,
-    valid: torch.Tensor,
+    ray: torch.Tensor,
     depth_gt: torch.Tensor,
     truncation: float,
     mask: torch.Tensor | None = None,
@@ -206,9 +210,9 @@ def free_space_loss(
 
     Shapes as in ``sdf_loss``. Returns () m^2.
     """
-    _check_samples(sdf, t, valid, depth_gt)
-    rays = _ray_mask(mask, sdf.shape[0], sdf.device) & (depth_gt > 0)
-    front = _in_front(t, valid, depth_gt, truncation, rays)
+    _check_samples(sdf, t, ray, depth_gt)
+    rays = _ray_mask(mask, depth_gt.shape[0], sdf.device) & (depth_gt > 0)
+    front = _in_front(t, ray, depth_gt, truncation, rays)
     return _masked_mean((sdf - truncation) ** 2, front)
 
 
@@ -219,7 +223,7 @@ def total_loss(
     render: RenderOut,
     sdf: torch.Tensor,
     t: torch.Tensor,
-    valid: torch.Tensor,
+    ray: torch.Tensor,
     color_gt: torch.Tensor,
     depth_gt: torch.Tensor,
     truncation: float,
@@ -229,7 +233,8 @@ def total_loss(
     """Weighted sum of the four terms.
 
     render: RenderOut of the R rays (its ``ok`` also masks the colour and depth terms: a ray with no
-    weight has no rendered value); sdf, t, valid: (R, S) the samples rendered; color_gt: (R, 3);
+    weight has no rendered value); sdf, t: (N,) the packed samples rendered, ray: (N,) int64 their
+    rays; color_gt: (R, 3);
     depth_gt: (R,) metres along the ray, 0 = invalid; truncation: st metres; weights: LossWeights;
     mask: (R,) bool or None. Returns (loss (), parts) with parts the unweighted terms "rgb", "depth",
     "sdf", "free_space" (detached).
@@ -240,7 +245,7 @@ def total_loss(
         raise ValueError(
             f"total_loss: color_norm must be one of {sorted(_COLOR_TERMS)}, got {weights.color_norm!r}"
         )
-    m = _ray_mask(mask, sdf.shape[0], sdf.device)
+    m = _ray_mask(mask, depth_gt.shape[0], sdf.device)
     shown = m & render.ok
     w = None
     if weights.depth_noise_power > 0:
@@ -248,8 +253,8 @@ def total_loss(
     parts = {
         "rgb": _COLOR_TERMS[weights.color_norm](render.color, color_gt, shown),
         "depth": depth_l1(render.depth, depth_gt, shown, w),
-        "sdf": sdf_loss(sdf, t, valid, depth_gt, truncation, m, w),
-        "free_space": free_space_loss(sdf, t, valid, depth_gt, truncation, m),
+        "sdf": sdf_loss(sdf, t, ray, depth_gt, truncation, m, w),
+        "free_space": free_space_loss(sdf, t, ray, depth_gt, truncation, m),
     }
     loss = (
         weights.rgb * parts["rgb"]
@@ -264,7 +269,7 @@ def ray_losses(
     render: RenderOut,
     sdf: torch.Tensor,
     t: torch.Tensor,
-    valid: torch.Tensor,
+    ray: torch.Tensor,
     color_gt: torch.Tensor,
     depth_gt: torch.Tensor,
     truncation: float,
@@ -277,7 +282,9 @@ def ray_losses(
     share depends on ray r alone; Gauss-Newton tracking (slam.gauss_newton) needs the shares one by
     one. Returns (R,) (0 for masked rays).
     """
-    m = _ray_mask(mask, sdf.shape[0], sdf.device)
+    _check_samples(sdf, t, ray, depth_gt)
+    n_rays = depth_gt.shape[0]
+    m = _ray_mask(mask, n_rays, sdf.device)
     shown = m & render.ok
     w = torch.ones_like(depth_gt)
     if weights.depth_noise_power > 0:
@@ -289,11 +296,13 @@ def ray_losses(
     residual = (render.depth - depth_gt).abs() * w
     depth = torch.where(has_depth, residual, 0.0) / has_depth.sum().clamp_min(1)
     rays = m & (depth_gt > 0)
-    target, band = _sdf_band(t, valid, depth_gt, truncation, rays)
-    sq = torch.where(band, (sdf - target) ** 2, 0.0).sum(dim=1) / band.sum(dim=1).clamp_min(1)
+    target, band = _sdf_band(t, ray, depth_gt, truncation, rays)
+    sq = ray_sum(torch.where(band, (sdf - target) ** 2, 0.0), ray, n_rays)
+    sq = sq / ray_sum(band.to(sdf.dtype), ray, n_rays).clamp_min(1)
     sdf_term = sq * w / rays.sum().clamp_min(1)
-    front = _in_front(t, valid, depth_gt, truncation, rays)
-    free = torch.where(front, (sdf - truncation) ** 2, 0.0).sum(dim=1) / front.sum().clamp_min(1)
+    front = _in_front(t, ray, depth_gt, truncation, rays)
+    free = ray_sum(torch.where(front, (sdf - truncation) ** 2, 0.0), ray, n_rays)
+    free = free / front.sum().clamp_min(1)
     return (
         weights.rgb * rgb
         + weights.depth * depth

@@ -41,6 +41,10 @@ __all__ = [
     "SampleMap",
     "corner_ids",
     "first_crossing",
+    "first_crossing_packed",
+    "packed_index",
+    "ray_sum",
+    "render_packed",
     "render_rays",
     "render_samples",
     "sdf_weights",
@@ -50,10 +54,11 @@ __all__ = [
 class RenderOut(NamedTuple):
     """Rendered rays.
 
-    depth: (R,) metres along the ray; color: (R, 3); weights: (R, S) unnormalised o_i, times delta_i and the
-    surface-band coverage when given (0 on padding and outside the band; may underflow to 0, see the
-    module docstring); weight_sum: (R,) their sum; ok: (R,) bool, the ray has a sample of positive weight
-    factor (rays with ok False get depth 0 and colour 0 and pass no gradient).
+    depth: (R,) metres along the ray; color: (R, 3); weights: per sample, (R, S) from render_rays and
+    (N,) from render_packed: unnormalised o_i, times delta_i and the surface-band coverage when given
+    (0 on padding and outside the band; may underflow to 0, see the module docstring); weight_sum:
+    (R,) their sum; ok: (R,) bool, the ray has a sample of positive weight factor (rays with ok
+    False get depth 0 and colour 0 and pass no gradient).
     """
 
     depth: torch.Tensor
@@ -118,6 +123,36 @@ def _log_weights(sdf: torch.Tensor, truncation: float) -> torch.Tensor:
     return -torch.nn.functional.softplus(-x) - torch.nn.functional.softplus(x)
 
 
+def packed_index(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The packed layout of padded samples: (ray, column) (N,) int64 each, the valid entries of
+    valid (R, S) bool in row-major order, so ``x[packed_index(valid)]`` lists them ray by ray,
+    each ray's samples in their order along it (docs/conventions.md, section 4)."""
+    return torch.nonzero(valid, as_tuple=True)
+
+
+def first_crossing_packed(
+    sdf: torch.Tensor, t: torch.Tensor, ray: torch.Tensor, n_rays: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``first_crossing`` of packed samples: sdf, t (N,) metres; ray (N,) int64 their rays in
+    [0, n_rays), ascending, each ray's samples consecutive and in order along it (``packed_index``).
+    Returns (t_cross (n_rays,) metres, 0 where none; found (n_rays,) bool). Not differentiable."""
+    with torch.no_grad():
+        s = sdf.detach()
+        n = s.shape[0]
+        found = torch.zeros(n_rays, dtype=torch.bool, device=s.device)
+        if n < 2:  # no ray with two samples (e.g. none hit the map): no crossing
+            return s.new_zeros(n_rays), found
+        change = (ray[1:] == ray[:-1]) & (s[:-1] > 0) & (s[1:] <= 0)
+        j = torch.nonzero(change).squeeze(1)
+        first = torch.full((n_rays,), n - 1, dtype=torch.int64, device=s.device)
+        first = first.scatter_reduce(0, ray[j], j, "amin")
+        found = first < n - 1
+        i = first.clamp_max(n - 2)
+        s0, s1, t0, t1 = s[i], s[i + 1], t[i], t[i + 1]
+        t_cross = t0 + (t1 - t0) * s0 / (s0 - s1).clamp_min(1e-30)
+        return torch.where(found, t_cross, torch.zeros_like(t_cross)), found
+
+
 def first_crossing(
     sdf: torch.Tensor, t: torch.Tensor, valid: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,18 +161,8 @@ def first_crossing(
     sdf, t: (R, S) metres; valid: (R, S) bool, valid samples packed first (docs/conventions.md, section 4).
     Returns (t_cross (R,) metres along the ray, 0 where none; found (R,) bool). Not differentiable.
     """
-    with torch.no_grad():
-        if sdf.shape[1] < 2:  # no ray with two samples (e.g. none hit the map): no crossing
-            zeros = sdf.new_zeros(sdf.shape[0])
-            return zeros, torch.zeros_like(zeros, dtype=torch.bool)
-        s = sdf.detach()
-        change = valid[:, 1:] & valid[:, :-1] & (s[:, :-1] > 0) & (s[:, 1:] <= 0)
-        found = change.any(dim=1)
-        i = torch.argmax(change.to(torch.int8), dim=1, keepdim=True)
-        s0, s1 = torch.gather(s, 1, i), torch.gather(s, 1, i + 1)
-        t0, t1 = torch.gather(t, 1, i), torch.gather(t, 1, i + 1)
-        t_cross = (t0 + (t1 - t0) * s0 / (s0 - s1).clamp_min(1e-30))[:, 0]
-        return torch.where(found, t_cross, torch.zeros_like(t_cross)), found
+    at = packed_index(valid)
+    return first_crossing_packed(sdf[at], t[at], at[0], sdf.shape[0])
 
 
 def _band_coverage(
@@ -147,15 +172,16 @@ def _band_coverage(
     t_cross: torch.Tensor,
     found: torch.Tensor,
 ) -> torch.Tensor:
-    """Fraction (R, S) of each sample's cell inside [t_cross - band, t_cross + band]; 1 without a crossing."""
-    lo, hi = (t_cross - band)[:, None], (t_cross + band)[:, None]
+    """Fraction of each sample's cell inside [t_cross - band, t_cross + band]; 1 without a crossing.
+    All arguments (N,), per sample (t_cross and found those of its ray)."""
+    lo, hi = t_cross - band, t_cross + band
     if delta is None:
         inside = ((t >= lo) & (t <= hi)).to(t.dtype)
     else:
         half = 0.5 * delta.detach()
         overlap = torch.minimum(t + half, hi) - torch.maximum(t - half, lo)
         inside = (overlap / (2 * half).clamp_min(1e-30)).clamp(0.0, 1.0)
-    return torch.where(found[:, None], inside, torch.ones_like(inside))
+    return torch.where(found, inside, torch.ones_like(inside))
 
 
 def _check(sdf: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, valid: torch.Tensor) -> None:
@@ -171,8 +197,26 @@ def _check(sdf: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, valid: torch.T
         raise ValueError(f"render_rays: valid must be bool, got {valid.dtype}")
 
 
+def _check_packed(
+    sdf: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, ray: torch.Tensor, delta
+) -> None:
+    n = sdf.shape[0]
+    if sdf.dim() != 1 or t.shape != (n,) or ray.shape != (n,) or rgb.shape != (n, 3):
+        raise ValueError(
+            f"render_packed: expected sdf, t, ray (N,) and rgb (N, 3), got {tuple(sdf.shape)}, "
+            f"{tuple(t.shape)}, {tuple(ray.shape)} and {tuple(rgb.shape)}"
+        )
+    if ray.dtype != torch.int64:
+        raise ValueError(f"render_packed: ray must be int64, got {ray.dtype}")
+    if delta is not None and delta.shape != (n,):
+        raise ValueError(f"render_packed: delta must be ({n},), got {tuple(delta.shape)}")
+
+
 def _check_crossing(
-    crossing: tuple[torch.Tensor, torch.Tensor], t: torch.Tensor, surface_band: float | None
+    crossing: tuple[torch.Tensor, torch.Tensor],
+    r: int,
+    dtype: torch.dtype,
+    surface_band: float | None,
 ) -> None:
     if surface_band is None:
         raise ValueError("render_rays: crossing is only used with a surface_band, got None")
@@ -181,10 +225,9 @@ def _check_crossing(
             f"render_rays: crossing must be (t_cross, found), got {len(crossing)} items"
         )
     t_cross, found = crossing
-    r = t.shape[0]
-    if t_cross.shape != (r,) or t_cross.dtype != t.dtype:
+    if t_cross.shape != (r,) or t_cross.dtype != dtype:
         raise ValueError(
-            f"render_rays: crossing t_cross must be ({r},) {t.dtype}, got shape "
+            f"render_rays: crossing t_cross must be ({r},) {dtype}, got shape "
             f"{tuple(t_cross.shape)} dtype {t_cross.dtype}"
         )
     if found.shape != (r,) or found.dtype != torch.bool:
@@ -192,6 +235,68 @@ def _check_crossing(
             f"render_rays: crossing found must be ({r},) bool, got shape {tuple(found.shape)} "
             f"dtype {found.dtype}"
         )
+
+
+def _check_settings(truncation: float, surface_band: float | None) -> None:
+    if not truncation > 0:
+        raise ValueError(f"render_rays: truncation must be > 0 metres, got {truncation}")
+    if surface_band is not None and not surface_band > 0:
+        raise ValueError(
+            f"render_rays: surface_band must be > 0 metres or None, got {surface_band}"
+        )
+
+
+def ray_sum(x: torch.Tensor, ray: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """Per-ray sums (n_rays, ...) of packed per-sample values x (N, ...) of rays ray (N,) int64."""
+    return x.new_zeros(n_rays, *x.shape[1:]).index_add(0, ray, x)
+
+
+def render_packed(
+    sdf: torch.Tensor,
+    rgb: torch.Tensor,
+    t: torch.Tensor,
+    ray: torch.Tensor,
+    n_rays: int,
+    truncation: float,
+    delta: torch.Tensor | None = None,
+    surface_band: float | None = None,
+    crossing: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> RenderOut:
+    """``render_rays`` of packed samples, the form tracking, mapping and image rendering use: work
+    and memory follow the N valid samples, not the padded R x S.
+
+    sdf, t: (N,) metres; rgb: (N, 3); ray: (N,) int64 each sample's ray in [0, n_rays), ascending,
+    each ray's samples consecutive and in order along it (``packed_index``); delta: (N,) metres or None;
+    truncation, surface_band: as in render_rays; crossing: ``first_crossing_packed`` of these
+    inputs when the caller has it (only with a surface_band). Returns RenderOut of the n_rays rays,
+    its weights (N,) per sample.
+    """
+    _check_packed(sdf, rgb, t, ray, delta)
+    _check_settings(truncation, surface_band)
+    if crossing is not None:
+        _check_crossing(crossing, n_rays, t.dtype, surface_band)
+    quad = torch.ones_like(t) if delta is None else delta
+    if surface_band is not None:
+        t_cross, found = (
+            first_crossing_packed(sdf, t, ray, n_rays) if crossing is None else crossing
+        )
+        quad = quad * _band_coverage(t, delta, surface_band, t_cross[ray], found[ray])
+    used = quad > 0
+    log_w = _log_weights(sdf, truncation) + torch.log(
+        torch.where(used, quad, torch.ones_like(quad))
+    )
+    log_w = torch.where(used, log_w, torch.full_like(log_w, -torch.inf))
+    top = torch.full((n_rays,), -torch.inf, dtype=t.dtype, device=t.device)
+    top = top.scatter_reduce(0, ray, log_w.detach(), "amax")
+    ok = torch.isfinite(top)
+    # The shift is one constant per ray: the normalised sums below do not depend on it.
+    rel = torch.exp(log_w - torch.where(ok, top, torch.zeros_like(top))[ray])
+    rel_sum = ray_sum(rel, ray, n_rays).clamp_min(1.0)  # >= 1 (the top sample) wherever ok
+    depth = torch.where(ok, ray_sum(rel * t, ray, n_rays) / rel_sum, torch.zeros_like(rel_sum))
+    color = ray_sum(rel[:, None] * rgb, ray, n_rays) / rel_sum[:, None]
+    color = torch.where(ok[:, None], color, torch.zeros_like(color))
+    weights = torch.where(used, sdf_weights(sdf, truncation) * quad, torch.zeros_like(sdf))
+    return RenderOut(depth, color, weights, ray_sum(weights, ray, n_rays), ok)
 
 
 def render_rays(
@@ -212,44 +317,25 @@ def render_rays(
     paper's unweighted sums; surface_band: metres along the ray around the first surface (see the module
     docstring), None = all samples; crossing: ``first_crossing(sdf, t, valid)`` of these very inputs,
     (t_cross (R,) metres, found (R,) bool), when the caller has it (only with a surface_band; None =
-    computed here). Returns RenderOut; gradients flow to sdf and rgb (t is a constant of the sampling).
+    computed here). Returns RenderOut (weights (R, S)); gradients flow to sdf and rgb (t is a constant
+    of the sampling). The padded form of ``render_packed``, which does the work.
     """
     _check(sdf, rgb, t, valid)
-    if not truncation > 0:
-        raise ValueError(f"render_rays: truncation must be > 0 metres, got {truncation}")
-    if surface_band is not None and not surface_band > 0:
-        raise ValueError(
-            f"render_rays: surface_band must be > 0 metres or None, got {surface_band}"
-        )
     if delta is not None and delta.shape != sdf.shape:
         raise ValueError(f"render_rays: delta must be {tuple(sdf.shape)}, got {tuple(delta.shape)}")
-    if crossing is not None:
-        _check_crossing(crossing, t, surface_band)
-    sdf = torch.where(valid, sdf, torch.zeros_like(sdf))
-    rgb = torch.where(valid[..., None], rgb, torch.zeros_like(rgb))
-    t = torch.where(valid, t, torch.zeros_like(t))
-    quad = torch.ones_like(t) if delta is None else torch.where(valid, delta, torch.zeros_like(t))
-    if surface_band is not None:
-        t_cross, found = first_crossing(sdf, t, valid) if crossing is None else crossing
-        quad = quad * _band_coverage(t, delta, surface_band, t_cross, found)
-    used = valid & (quad > 0)
-    log_w = _log_weights(sdf, truncation) + torch.log(
-        torch.where(used, quad, torch.ones_like(quad))
+    at = packed_index(valid)
+    out = render_packed(
+        sdf[at],
+        rgb[at],
+        t[at],
+        at[0],
+        sdf.shape[0],
+        truncation,
+        None if delta is None else delta[at],
+        surface_band,
+        crossing,
     )
-    log_w = torch.where(used, log_w, torch.full_like(log_w, -torch.inf))
-    if log_w.shape[1]:
-        top = log_w.detach().max(dim=1, keepdim=True).values
-    else:
-        top = torch.full((log_w.shape[0], 1), -torch.inf, dtype=t.dtype, device=t.device)
-    ok = torch.isfinite(top[:, 0])
-    # The shift is one constant per ray: the normalised sums below do not depend on it.
-    rel = torch.exp(log_w - torch.where(ok[:, None], top, torch.zeros_like(top)))
-    rel_sum = rel.sum(dim=1).clamp_min(1.0)  # >= 1 (the top sample) wherever ok
-    depth = torch.where(ok, (rel * t).sum(dim=1) / rel_sum, torch.zeros_like(rel_sum))
-    color = (rel[..., None] * rgb).sum(dim=1) / rel_sum[:, None]
-    color = torch.where(ok[:, None], color, torch.zeros_like(color))
-    weights = torch.where(used, sdf_weights(sdf, truncation) * quad, torch.zeros_like(sdf))
-    return RenderOut(depth, color, weights, weights.sum(dim=1), ok)
+    return out._replace(weights=out.weights.new_zeros(sdf.shape).index_put(at, out.weights))
 
 
 def render_samples(
@@ -260,9 +346,9 @@ def render_samples(
     rays_d: torch.Tensor,
     truncation: float,
     surface_band: float | None = None,
-) -> tuple[RenderOut, torch.Tensor]:
+) -> tuple[RenderOut, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """The rendering of a ray batch from its samples: the field queried at each valid sample, then
-    ``render_rays``. This is the one path tracking, mapping and image rendering take.
+    ``render_packed``. This is the one path tracking, mapping and image rendering take.
 
     samples: ``sample_rays``' result for these rays (computed without gradients); rays_o, rays_d:
     (R, 3) world metres and unit directions of the whole batch: the sample points are recomputed as
@@ -270,42 +356,35 @@ def render_samples(
     st in metres; surface_band: metres around the first crossing (see the module docstring) or None.
     With a band, colour is decoded only for samples that can carry weight (inside the band around
     the first crossing, or on rays without one): the others weigh 0, and skipping them removes most
-    of the decoder's cost. Returns (RenderOut, sdf (R', S) metres, 0 on padding).
+    of the decoder's cost. Returns (RenderOut of the R' rows of samples, its weights (N,); sdf (N,)
+    metres; at: ``packed_index(samples.valid)``, the (row, column) of each of the N valid samples).
     """
-    kept, valid, t = samples.ray_index, samples.valid, samples.t
-    # The valid entries' (row, column) once, for every gather and scatter below (a boolean mask
-    # would be turned into them again at each use).
-    at = torch.nonzero(valid, as_tuple=True)
-    o = rays_o[kept][:, None, :].expand(-1, t.shape[1], -1)[at]
-    d = rays_d[kept][:, None, :].expand(-1, t.shape[1], -1)[at]
-    points = o + t[at][:, None] * d
+    kept, t = samples.ray_index, samples.t
+    at = packed_index(samples.valid)
+    ray, n_rays = at[0], t.shape[0]
+    t, delta = t[at], samples.delta[at]
+    origin = kept[ray]
+    points = rays_o[origin] + t[:, None] * rays_d[origin]
     level, vid = samples.level[at], samples.voxel_id[at]
     ids, rows = corner_ids(hmv, field, level, vid)
     uvw = hmv.local_coords(points, level, vid)
-    sdf = t.new_zeros(t.shape).index_put(at, field.query_sdf(ids, uvw, rows))
-    colour, crossing = valid, None
-    if surface_band is not None:
-        crossing = first_crossing(sdf, t, valid)  # render_rays' band needs it too
+    sdf = field.query_sdf(ids, uvw, rows)
+    crossing = None
+    if surface_band is None:
+        rgb = field.query_color(ids, uvw, rows)
+    else:
+        crossing = first_crossing_packed(sdf, t, ray, n_rays)  # render_packed's band needs it too
         t_cross, found = crossing
-        half = 0.5 * samples.delta
-        # Inclusive edges: a superset of render_rays' band (whose edge samples weigh 0). Keep it
-        # so: the decoder's batch size changes float rounding and with it the trajectories.
-        near_band = (t + half >= (t_cross - surface_band)[:, None]) & (
-            t - half <= (t_cross + surface_band)[:, None]
+        half = 0.5 * delta
+        # Inclusive edges: a superset of render_packed's band (whose edge samples weigh 0). Keep
+        # it so: the decoder's batch size changes float rounding and with it the trajectories.
+        near_band = (t + half >= (t_cross - surface_band)[ray]) & (
+            t - half <= (t_cross + surface_band)[ray]
         )
-        colour = valid & (near_band | ~found[:, None])
-    pick = colour[at]
-    rgb_valid = t.new_zeros(pick.shape[0], 3)
-    rgb_valid[pick] = field.query_color(ids[pick], uvw[pick], rows)
-    rgb = t.new_zeros(*t.shape, 3).index_put(at, rgb_valid)
-    out = render_rays(
-        sdf,
-        rgb,
-        t,
-        valid,
-        truncation,
-        delta=samples.delta,
-        surface_band=surface_band,
-        crossing=crossing,
+        pick = near_band | ~found[ray]
+        rgb = t.new_zeros(t.shape[0], 3)
+        rgb[pick] = field.query_color(ids[pick], uvw[pick], rows)
+    out = render_packed(
+        sdf, rgb, t, ray, n_rays, truncation, delta, surface_band=surface_band, crossing=crossing
     )
-    return out, sdf
+    return out, sdf, at

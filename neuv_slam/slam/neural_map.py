@@ -41,13 +41,15 @@ BOX_MARGIN = 1e-2
 class RayRender:
     """What one render of a ray batch gives: the compositing result, the samples and their SDF.
 
-    kept: (R',) indices of the input rays that hit the map; sdf: (R', S) metres (0 on padding).
+    kept: (R',) indices of the input rays that hit the map; sdf: (N,) metres at the N valid samples,
+    packed; at: their (row, column) in the samples' (R', S) layout (render.volume.packed_index).
     """
 
     out: RenderOut
     samples: RaySamples
     sdf: torch.Tensor
     kept: torch.Tensor
+    at: tuple[torch.Tensor, torch.Tensor]
 
 
 class NeuralMap:
@@ -183,8 +185,8 @@ class NeuralMap:
                 )
         band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
-        out, sdf = render_samples(self.hmv, self.field, samples, rays_o, rays_d, sharp, band)
-        return RayRender(out, samples, sdf, samples.ray_index)
+        out, sdf, at = render_samples(self.hmv, self.field, samples, rays_o, rays_d, sharp, band)
+        return RayRender(out, samples, sdf, samples.ray_index, at)
 
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:
         """Far bound of rays with observed distance t_gt (R,): just past the truncation band behind it."""
@@ -229,8 +231,8 @@ class NeuralMap:
         args = (
             rr.out,
             rr.sdf,
-            rr.samples.t,
-            rr.samples.valid,
+            rr.samples.t[rr.at],
+            rr.at[0],
             rays.rgb_gt[k],
             t_gt,
             self.render_cfg.truncation,
