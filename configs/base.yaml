@@ -62,6 +62,7 @@ tracking:
   resample_m: 0.0         # gauss_newton: samples drawn anew after this move (config.py)
   sdf_iters: 0            # point-to-SDF steps before rendering (config.py)
   sdf_points: 4096
+  model_start: off        # frame-to-model RGB-D odometry start: off, retry, always (config.py)
 
 mapping:
   iters: 15

@@ -138,6 +138,12 @@ def _optimisation(cfg: Config) -> None:
     check(0 <= t.min_hits <= 1, "tracking.min_hits", "in [0, 1]", t.min_hits)
     for name in ("max_step_m", "max_step_deg"):
         check(getattr(t, name) > 0, f"tracking.{name}", "> 0", getattr(t, name))
+    check(
+        t.model_start == "off" or importlib.util.find_spec("open3d") is not None,
+        "tracking.model_start",
+        "off, or the open3d package to be installed (pip install open3d-cpu, or the eval extra)",
+        t.model_start,
+    )
     check(cfg.slam.max_lag >= 1, "slam.max_lag", ">= 1", cfg.slam.max_lag)
     check(
         cfg.loss.depth_noise_power >= 0,

@@ -172,6 +172,15 @@ class TrackingConfig:
     # before the rendering iterations, kept when they lower the tracking loss; 0 = off (the paper).
     sdf_iters: int = 0
     sdf_points: int = 4096
+    # Frame-to-model RGB-D odometry (slam.model_odometry: the map rendered at the guess, at most
+    # 160 px wide, and Open3D's multi-scale hybrid odometry aligning the frame to it) as one more
+    # start: "retry", for the guard's retries of an implausible frame; "always", at every frame
+    # (a render a frame: ~0.1 s at 80x60, ~0.5 s at 160x120 on CPU); "off". Needs open3d. From 6
+    # cm / 6 degree starts on the tracker test's map, 11 of 12 converge with it and 5 of 12
+    # without (docs/results.md, "2026-12-17 (small hours, later)"). No run of the six rows there
+    # has a retry, so "retry" would change none of them; "off" stays the default until a
+    # sequence with lost frames is measured.
+    model_start: Literal["off", "retry", "always"] = "off"
     # Loss of tracking (slam.guard): a frame is implausible when its final loss and its median
     # depth residual exceed these many times their running medians (0 = off), when fewer than
     # min_hits of its rays hit the map, or when it is more than max_step_m / max_step_deg from

@@ -169,7 +169,12 @@ def _coerce(value: Any, tp: Any, key: str, sources: dict) -> Any:
             return _coerce(value, non_none[0], key, sources)
         fail(_type_name(tp))
     if origin is Literal:
-        if value not in typing.get_args(tp):
+        options = typing.get_args(tp)
+        # YAML 1.1 reads a bare off / on as false / true: give them back their word.
+        word = {False: "off", True: "on"}.get(value) if isinstance(value, bool) else None
+        if word in options:
+            return word
+        if isinstance(value, bool) or value not in options:
             fail(_type_name(tp))
         return value
     if origin is list:

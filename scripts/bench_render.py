@@ -123,7 +123,14 @@ def one_step(m, field, optimizers, frame, k, n_rays: int, g: torch.Generator) ->
     sampled = time.perf_counter()
     out, sdf, at = render_samples(m, field, s, rays_o, rays_d, TRUNCATION)
     loss, _ = total_loss(
-        out, sdf, s.t[at], at[0], rgb[v, u][s.ray_index], t_gt[s.ray_index], TRUNCATION, LossWeights()
+        out,
+        sdf,
+        s.t[at],
+        at[0],
+        rgb[v, u][s.ray_index],
+        t_gt[s.ray_index],
+        TRUNCATION,
+        LossWeights(),
     )
     forward = time.perf_counter()
     loss.backward()

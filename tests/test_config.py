@@ -105,6 +105,10 @@ def test_unknown_preset_lists_available(tmp_path):
         ("data.distortion=[0.1, -0.2, 0, 0, 0.3]", ("data", "distortion"), [0.1, -0.2, 0, 0, 0.3]),
         ("tracking.motion=constant_velocity", ("tracking", "motion"), "constant_velocity"),
         ("data.synthetic.n_frames=10", ("data", "synthetic", "n_frames"), 10),
+        # YAML reads a bare off as false: a choice that has the word "off" takes it back.
+        ("output.viewer=off", ("output", "viewer"), "off"),
+        ("tracking.model_start=off", ("tracking", "model_start"), "off"),
+        ("tracking.model_start=retry", ("tracking", "model_start"), "retry"),
     ],
 )
 def test_set_is_typed_by_the_schema(tmp_path, override, key, expected):
@@ -114,6 +118,15 @@ def test_set_is_typed_by_the_schema(tmp_path, override, key, expected):
         value = getattr(value, part)
     assert value == expected
     assert type(value) is type(expected)
+
+
+def test_a_boolean_is_no_choice_without_that_word(tmp_path):
+    """false is "off" only for choices that have "off"; elsewhere it is an error naming the key."""
+    c = write(tmp_path / "run.yaml", "seed: 0\n")
+    with pytest.raises(ConfigError, match=r"tracking\.motion .*expected one of .*got False"):
+        load_config(c, ["tracking.motion=off"])
+    with pytest.raises(ConfigError, match=r"output\.viewer .*got True"):
+        load_config(c, ["output.viewer=on"])
 
 
 @pytest.mark.parametrize("bad", ["mapping.iters", "=3", "mapping.iters.x=3"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 
 import numpy as np
 import pytest
@@ -92,3 +93,41 @@ def test_an_unrelated_frame_is_lost_not_mapped_and_tracking_reacquires(tmp_path_
     assert clean["skipped_frames"]["count"] == 0  # and no false alarm on the clean sequence
     # kept at the motion model's prediction (the last pose), not at the odometry's jump
     np.testing.assert_array_equal(system.traj.c2w[12], system.traj.c2w[11])
+
+
+def test_an_implausible_frame_is_retried_first_from_the_models_view(tmp_path, monkeypatch):
+    """tracking.model_start: retry. The guard rejects the first result; the retry starts from the
+    frame aligned to the map's view from the first try's start (slam.model_odometry), before the
+    other guesses; without the setting, from the other guesses only."""
+    import neuv_slam.slam.system as system_module
+
+    first, other, aligned = torch.eye(4), torch.eye(4), torch.eye(4)
+    other[0, 3], aligned[1, 3] = 0.1, 0.2
+    for setting, expected in (("retry", [first, aligned]), ("off", [first, other])):
+        cfg = sf.slam_config(tmp_path, f"tracking.model_start={setting}")
+        system = SlamSystem(cfg, "cpu")
+        system._last = torch.eye(4)
+        starts, views = [], []
+
+        def track(nmap, frame, init, starts=starts):
+            start = init.reshape(-1, 4, 4)[0]
+            starts.append(start)
+            return TrackResult(start, 1.0, 5, [], hits=1.0, resid=0.01, start=start)
+
+        def view(nmap, frame, c2w, views=views):
+            views.append(c2w)
+            return aligned
+
+        monkeypatch.setattr(system.tracker, "track", track)
+        monkeypatch.setattr(system_module, "model_start", view)
+        # Implausible until the pose has moved from the first guess.
+        monkeypatch.setattr(
+            system.guard,
+            "problem",
+            lambda res, last: "bad" if torch.equal(res.c2w, first) else None,
+        )
+        frame = types.SimpleNamespace(index=7)
+        res = system._guarded(frame, torch.stack([first, other]), prediction=first)
+        assert res.skipped is None and res.retries == 1
+        assert all(torch.equal(a, b) for a, b in zip(starts, expected, strict=True))
+        assert [torch.equal(v, first) for v in views] == ([True] if setting == "retry" else [])

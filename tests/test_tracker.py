@@ -20,6 +20,7 @@ import torch
 from neuv_slam.config_schema import TrackingConfig
 from neuv_slam.datasets import make_dataset
 from neuv_slam.geometry import pose_distance, se3_exp, so3_exp
+from neuv_slam.slam.model_odometry import model_start
 from neuv_slam.slam.rays import make_rays, sample_pixels
 from neuv_slam.slam.system import SlamSystem
 from neuv_slam.slam.tracker import Tracker, _stalled, motion_model, predict_pose
@@ -103,6 +104,39 @@ def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted, res
         res = Tracker(cfg, system.cfg.loss, seed=0).track(system.nmap, frame, start)
         dt, dr = pose_distance(res.c2w.double(), frame.c2w_gt.double())
         assert float(dt) < 0.005 and math.degrees(float(dr)) < 0.3, (float(dt), float(dr))
+
+
+@pytest.mark.slow
+def test_the_model_start_widens_the_basin_to_6_cm_and_6_degrees(fitted):
+    """Issue 14's basin: from 6 cm / 6 degrees in six random directions, Levenberg-Marquardt
+    started from the frame aligned to the map's view (tracking.model_start: always) ends within
+    5 mm and 0.3 degrees. Without that start 4 of 12 such starts converge (docs/results.md)."""
+    pytest.importorskip("open3d")
+    system, frame = fitted
+    cfg = dataclasses.replace(
+        system.cfg.tracking, method="gauss_newton", iters=15, model_start="always"
+    )
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(6):
+        start = frame.c2w_gt @ random_offset(gen, 0.06, 6.0)
+        res = Tracker(cfg, system.cfg.loss, seed=0).track(system.nmap, frame, start)
+        dt, dr = pose_distance(res.c2w.double(), frame.c2w_gt.double())
+        assert float(dt) < 0.005 and math.degrees(float(dr)) < 0.3, (float(dt), float(dr))
+
+
+def test_the_model_start_recovers_a_known_offset_and_declines_an_empty_view(fitted):
+    """model_start alone: from 4 cm / 4 degrees it lands within 2 cm and 1 degree of GT (the
+    tracker refines from there); a guess looking away from the map gives None."""
+    pytest.importorskip("open3d")
+    system, frame = fitted
+    gen = torch.Generator().manual_seed(2)
+    start = frame.c2w_gt @ random_offset(gen, 0.04, 4.0)
+    aligned = model_start(system.nmap, frame, start)
+    dt, dr = pose_distance(aligned.double(), frame.c2w_gt.double())
+    assert float(dt) < 0.02 and math.degrees(float(dr)) < 1.0, (float(dt), math.degrees(dr))
+    away = frame.c2w_gt.clone()
+    away[:3, :3] = away[:3, :3] @ so3_exp(torch.tensor([0.0, math.pi, 0.0]))  # looks backwards
+    assert model_start(system.nmap, frame, away) is None
 
 
 def _loss_at(system, frame, c2w, u, v, moved_from=None) -> float:

@@ -19,6 +19,7 @@ from neuv_slam.config import Config
 from neuv_slam.datasets.frame import Frame
 from neuv_slam.slam.guard import MAX_LOST_IN_A_ROW, TrackingGuard
 from neuv_slam.slam.mapper import Mapper
+from neuv_slam.slam.model_odometry import model_start
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.odometry import frame_to_frame
 from neuv_slam.slam.rays import FrameData, frame_to_device
@@ -111,7 +112,9 @@ class SlamSystem:
         self, frame: FrameData, guess: torch.Tensor, prediction: torch.Tensor
     ) -> TrackResult:
         """Track from the guesses (K, 4, 4); an implausible result (slam.guard) is retried from the
-        other guesses, and if none gives a plausible one the frame is lost: skipped, at the
+        other guesses (with tracking.model_start "retry", first from the frame aligned to the
+        map's view from its start, slam.model_odometry), and if none gives a plausible one the
+        frame is lost: skipped, at the
         prediction (4, 4): the motion model's, never the odometry's (which may have jumped with
         the frame)."""
         res = self.tracker.track(self.nmap, frame, guess)
@@ -120,6 +123,11 @@ class SlamSystem:
         problem = self.guard.problem(res, self._last)
         iter_ms, retries, align_ms = list(res.iter_ms), 0, res.align_ms
         others = [g for g in guess if res.start is None or not torch.equal(g, res.start)]
+        if problem is not None and self.cfg.tracking.model_start == "retry":
+            aligned = model_start(self.nmap, frame, res.start)  # the map's view of the scene
+            if aligned is not None:
+                log.info("frame %d: %s; retrying from the map's view first", frame.index, problem)
+                others.insert(0, aligned)
         for other in others:
             if problem is None:
                 break

@@ -12,6 +12,7 @@ from neuv_slam.config import LossConfig, TrackingConfig
 from neuv_slam.geometry import backproject_pixels, invert_pose, pose_distance, retract_pose
 from neuv_slam.render.sampling import RaySamples
 from neuv_slam.slam.gauss_newton import lm_step, pose_generators, ray_pose_gradients
+from neuv_slam.slam.model_odometry import model_start
 from neuv_slam.slam.neural_map import NeuralMap, RayRender
 from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
 from neuv_slam.slam.sdf_align import align_to_sdf
@@ -151,8 +152,10 @@ class Tracker:
 
     def track(self, nmap: NeuralMap, frame: FrameData, c2w_init: torch.Tensor) -> TrackResult:
         """c2w_init: (4, 4) initial pose, or (K, 4, 4) candidates (predict_pose): the optimisation
-        starts from the candidate with the lowest loss on the frame's rays, first aligned to the
-        map's SDF where tracking.sdf_iters > 0 (`_sdf_start`)."""
+        starts from the candidate with the lowest loss on the frame's rays (with
+        tracking.model_start "always", that candidate or its frame-to-model alignment,
+        `_model_start`), first aligned to the map's SDF where tracking.sdf_iters > 0
+        (`_sdf_start`)."""
         cfg = self.cfg
         inits = c2w_init.detach().to(nmap.device, torch.float32).reshape(-1, 4, 4)
         # One pixel set for all iterations: the losses of different iterations are then comparable,
@@ -164,6 +167,8 @@ class Tracker:
                 scores = self._scores(nmap, frame, u, v, inits)
                 best = min(range(len(scores)), key=lambda i: scores[i][0])
                 guess, score = inits[best], scores[best]
+            if cfg.model_start == "always":
+                guess, score = self._model_start(nmap, frame, u, v, guess, score)
             # Rotate about the frame's median-depth point (see geometry.retract_pose).
             pivot = float(frame.depth[frame.valid].median())
             solve = self._adam if cfg.method == "paper" else self._gauss_newton
@@ -180,6 +185,26 @@ class Tracker:
         res.start = guess  # the guess it came from (slam.guard retries the others)
         res.align_ms = align_ms
         return res
+
+    def _model_start(
+        self,
+        nmap: NeuralMap,
+        frame: FrameData,
+        u: torch.Tensor,
+        v: torch.Tensor,
+        guess: torch.Tensor,
+        score: tuple[float, int] | None,
+    ) -> tuple[torch.Tensor, tuple[float, int]]:
+        """The guess (4, 4) or its frame-to-model alignment (slam.model_odometry), whichever has
+        the lower tracking loss on pixels (u, v), with its `_scores`; score: the guess's, if
+        known."""
+        aligned = model_start(nmap, frame, guess)
+        if aligned is None:
+            return guess, score or self._scores(nmap, frame, u, v, guess[None])[0]
+        poses = torch.stack([guess, aligned]) if score is None else aligned[None]
+        scores = self._scores(nmap, frame, u, v, poses)
+        scores = scores if score is None else [score, *scores]
+        return (guess, scores[0]) if scores[0][0] <= scores[1][0] else (aligned, scores[1])
 
     def _sdf_start(
         self,
