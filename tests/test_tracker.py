@@ -98,9 +98,14 @@ def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted, res
     cfg = dataclasses.replace(
         system.cfg.tracking, method="gauss_newton", iters=15, resample_m=resample_m
     )
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(6):
-        start = frame.c2w_gt @ random_offset(gen, 0.02, 2.0)
+    _assert_converges(system, frame, cfg, torch.Generator().manual_seed(0), 0.02, 2.0)
+
+
+def _assert_converges(system, frame, cfg, gen, metres, degrees, starts=6):
+    """Tracking with cfg from `starts` random offsets of the given size ends within 5 mm and 0.3
+    degrees of GT."""
+    for _ in range(starts):
+        start = frame.c2w_gt @ random_offset(gen, metres, degrees)
         res = Tracker(cfg, system.cfg.loss, seed=0).track(system.nmap, frame, start)
         dt, dr = pose_distance(res.c2w.double(), frame.c2w_gt.double())
         assert float(dt) < 0.005 and math.degrees(float(dr)) < 0.3, (float(dt), float(dr))
@@ -110,18 +115,14 @@ def test_gauss_newton_converges_in_few_iterations_from_random_starts(fitted, res
 def test_the_model_start_widens_the_basin_to_6_cm_and_6_degrees(fitted):
     """Issue 14's basin: from 6 cm / 6 degrees in six random directions, Levenberg-Marquardt
     started from the frame aligned to the map's view (tracking.model_start: always) ends within
-    5 mm and 0.3 degrees. Without that start 4 of 12 such starts converge (docs/results.md)."""
+    5 mm and 0.3 degrees. Without that start 4 of these 6 converge (and 5 of 12 other draws,
+    docs/results.md)."""
     pytest.importorskip("open3d")
     system, frame = fitted
     cfg = dataclasses.replace(
         system.cfg.tracking, method="gauss_newton", iters=15, model_start="always"
     )
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(6):
-        start = frame.c2w_gt @ random_offset(gen, 0.06, 6.0)
-        res = Tracker(cfg, system.cfg.loss, seed=0).track(system.nmap, frame, start)
-        dt, dr = pose_distance(res.c2w.double(), frame.c2w_gt.double())
-        assert float(dt) < 0.005 and math.degrees(float(dr)) < 0.3, (float(dt), float(dr))
+    _assert_converges(system, frame, cfg, torch.Generator().manual_seed(1), 0.06, 6.0)
 
 
 def test_the_model_start_recovers_a_known_offset_and_declines_an_empty_view(fitted):

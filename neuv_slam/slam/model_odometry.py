@@ -24,9 +24,8 @@ from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData
 
-__all__ = ["MIN_RENDERED", "OPEN3D_INSTALL", "model_start", "require_open3d", "view_factor"]
+__all__ = ["MAX_WIDTH", "MIN_RENDERED", "model_start", "require_open3d", "view_factor"]
 
-OPEN3D_INSTALL = "pip install open3d-cpu  (or: pip install open3d; the eval extra has it)"
 # Iterations per pyramid level, coarse to fine (Open3D's order): three levels of a 160 px view.
 LEVEL_ITERS = (20, 10, 5)
 # The view is rendered at most this wide: wide enough for three pyramid levels, cheap enough for
@@ -42,7 +41,9 @@ def require_open3d(key: str):
     try:
         import open3d
     except ImportError as e:
-        raise ImportError(f"{key} needs open3d, which is not installed: {OPEN3D_INSTALL}") from e
+        raise ImportError(
+            f"{key} needs open3d, which is not installed: pip install open3d-cpu (or the eval extra)"
+        ) from e
     return open3d
 
 

@@ -114,9 +114,8 @@ class SlamSystem:
         """Track from the guesses (K, 4, 4); an implausible result (slam.guard) is retried from the
         other guesses (with tracking.model_start "retry", first from the frame aligned to the
         map's view from its start, slam.model_odometry), and if none gives a plausible one the
-        frame is lost: skipped, at the
-        prediction (4, 4): the motion model's, never the odometry's (which may have jumped with
-        the frame)."""
+        frame is lost: skipped, at the prediction (4, 4): the motion model's, never the
+        odometry's (which may have jumped with the frame)."""
         res = self.tracker.track(self.nmap, frame, guess)
         if res.skipped is not None:
             return res
