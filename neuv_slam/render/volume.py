@@ -139,9 +139,8 @@ def first_crossing_packed(
     with torch.no_grad():
         s = sdf.detach()
         n = s.shape[0]
-        found = torch.zeros(n_rays, dtype=torch.bool, device=s.device)
         if n < 2:  # no ray with two samples (e.g. none hit the map): no crossing
-            return s.new_zeros(n_rays), found
+            return s.new_zeros(n_rays), torch.zeros(n_rays, dtype=torch.bool, device=s.device)
         change = (ray[1:] == ray[:-1]) & (s[:-1] > 0) & (s[1:] <= 0)
         j = torch.nonzero(change).squeeze(1)
         first = torch.full((n_rays,), n - 1, dtype=torch.int64, device=s.device)

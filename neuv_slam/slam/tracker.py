@@ -194,13 +194,13 @@ class Tracker:
         v: torch.Tensor,
         guess: torch.Tensor,
         score: tuple[float, int] | None,
-    ) -> tuple[torch.Tensor, tuple[float, int]]:
+    ) -> tuple[torch.Tensor, tuple[float, int] | None]:
         """The guess (4, 4) or its frame-to-model alignment (slam.model_odometry), whichever has
         the lower tracking loss on pixels (u, v), with its `_scores`; score: the guess's, if
-        known."""
+        known (and it stays unknown, None, when there is no alignment to compare with)."""
         aligned = model_start(nmap, frame, guess)
         if aligned is None:
-            return guess, score or self._scores(nmap, frame, u, v, guess[None])[0]
+            return guess, score
         poses = torch.stack([guess, aligned]) if score is None else aligned[None]
         scores = self._scores(nmap, frame, u, v, poses)
         scores = scores if score is None else [score, *scores]
