@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from neuv_slam.field.interp import blend, interpolate, interpolate_corners, trilinear_weights
+from neuv_slam.field.interp import interpolate, interpolate_corners, trilinear_weights
 from neuv_slam.map.keys import CORNER_OFFSETS
 
 
@@ -63,71 +63,69 @@ def test_weights_sum_to_one_and_reproduce_linear_functions():
     )
 
 
-def test_gradcheck_float64():
-    values, ids, uvw = _random_case(n=4, v=10, c=2)
-    values.requires_grad_()
-    uvw.requires_grad_()
-    assert torch.autograd.gradcheck(lambda v, u: interpolate(v, ids, u), (values, uvw))
-
-
 def test_corners_variant_equals_gather():
     values, ids, uvw = _random_case()
     torch.testing.assert_close(interpolate_corners(values[ids], uvw), interpolate(values, ids, uvw))
 
 
 @pytest.mark.parametrize("channels", [1, 5])
-@pytest.mark.parametrize("needs", ["both", "values", "weights"])
-def test_blend_matches_gather_and_sum(needs, channels):
-    """The fused blend against the plain-autograd gather, multiply and sum, values and gradients,
-    with each input alone requiring grad (the backward computes only what is asked), for one
-    channel (the SDF, its own backward branch) and several."""
+@pytest.mark.parametrize("needs", ["both", "values", "uvw"])
+def test_backward_matches_the_slow_loop_per_input(needs, channels):
+    """The hand-written backward against the per-point loop, with each input alone requiring grad
+    (the backward computes only what is asked), for one channel (the SDF, its own branch of the
+    values' gradient) and several (corner by corner); points outside [0, 1]^3 too, where the
+    weights extrapolate."""
     values, ids, uvw = _random_case(n=9, v=12, c=channels)
-    w = trilinear_weights(uvw) * 1.3  # any weights, not only a partition of unity
-    a_v, a_w = values.clone(), w.clone()
-    b_v, b_w = values.clone(), w.clone()
+    uvw = uvw * 1.4 - 0.2
+    a_v, a_u = values.clone(), uvw.clone()
+    b_v, b_u = values.clone(), uvw.clone()
     inputs_a, inputs_b = [], []
     if needs in ("both", "values"):
         inputs_a.append(a_v.requires_grad_())
         inputs_b.append(b_v.requires_grad_())
-    if needs in ("both", "weights"):
-        inputs_a.append(a_w.requires_grad_())
-        inputs_b.append(b_w.requires_grad_())
-    fused = blend(a_v, ids, a_w)
-    ref = (b_w[:, :, None] * b_v[ids]).sum(1)
-    torch.testing.assert_close(fused, ref)
-    g = torch.randn_like(ref)
+    if needs in ("both", "uvw"):
+        inputs_a.append(a_u.requires_grad_())
+        inputs_b.append(b_u.requires_grad_())
+    fast = interpolate(a_v, ids, a_u)
+    slow = _slow_interpolate(b_v, ids, b_u)
+    torch.testing.assert_close(fast, slow)
+    g = torch.randn_like(slow)
     for x, y in zip(
-        torch.autograd.grad(fused, inputs_a, g), torch.autograd.grad(ref, inputs_b, g), strict=True
+        torch.autograd.grad(fast, inputs_a, g), torch.autograd.grad(slow, inputs_b, g), strict=True
     ):
         torch.testing.assert_close(x, y)
 
 
 @pytest.mark.parametrize("channels", [1, 3])
-def test_blend_gradcheck_float64(channels):
+def test_gradcheck_float64_per_channel_count(channels):
     values, ids, uvw = _random_case(n=5, v=9, c=channels)
-    w = trilinear_weights(uvw).requires_grad_()
     values.requires_grad_()
-    assert torch.autograd.gradcheck(lambda v, ww: blend(v, ids, ww), (values, w))
+    uvw.requires_grad_()
+    assert torch.autograd.gradcheck(lambda v, u: interpolate(v, ids, u), (values, uvw))
 
 
-def test_blend_gradient_reaches_a_sparse_embedding_table():
-    """The mapper's sparse path: the blended table is F.embedding(rows, param, sparse=True)."""
+def test_gradient_reaches_a_sparse_embedding_table():
+    """The mapper's sparse path: the interpolated table is F.embedding(rows, param, sparse=True)."""
     param = torch.randn(30, 4, dtype=torch.float64, requires_grad=True)
     rows = torch.tensor([3, 7, 11, 29])
     _, ids, uvw = _random_case(n=6, v=4, c=4)
     table = torch.nn.functional.embedding(rows, param, sparse=True)
-    blend(table, ids, trilinear_weights(uvw)).sum().backward()
+    interpolate(table, ids, uvw).sum().backward()
     ref = param.detach().clone().requires_grad_()
-    (trilinear_weights(uvw)[:, :, None] * ref[rows][ids]).sum().backward()
+    _slow_interpolate(ref[rows], ids, uvw).sum().backward()
     torch.testing.assert_close(param.grad.to_dense(), ref.grad)
 
 
-def test_blend_rejects_weights_of_another_shape_or_dtype():
-    values, ids, uvw = _random_case()
-    with pytest.raises(ValueError, match="blend: weights"):
-        blend(values, ids, trilinear_weights(uvw).float())
-    with pytest.raises(ValueError, match="blend: weights"):
-        blend(values, ids, trilinear_weights(uvw)[:, :4])
+def test_mixed_dtypes_give_the_values_dtype_and_uvw_its_gradient():
+    values, ids, uvw = _random_case(dtype=torch.float32)
+    uvw = uvw.double().requires_grad_()
+    out = interpolate(values.requires_grad_(), ids, uvw)
+    assert out.dtype == torch.float32
+    out.sum().backward()
+    assert uvw.grad.dtype == torch.float64
+    ref = uvw.detach().float().requires_grad_()
+    _slow_interpolate(values.detach(), ids, ref).sum().backward()
+    torch.testing.assert_close(uvw.grad.float(), ref.grad)
 
 
 def test_float32_dtype_and_empty_batch():

@@ -13,6 +13,8 @@ from neuv_slam.render.sampling import sample_points, sample_rays
 from neuv_slam.render.volume import (
     first_crossing,
     first_crossing_packed,
+    gather_packed,
+    packed_index,
     render_packed,
     render_rays,
     render_samples,
@@ -141,6 +143,16 @@ def test_first_crossing_matches_a_loop():
             a, b = hits[0]
             z = t[r, a] + (t[r, b] - t[r, a]) * sdf[r, a] / (sdf[r, a] - sdf[r, b])
             assert math.isclose(float(t_cross[r]), float(z), rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("trailing", [(), (3,)])
+def test_gather_packed_lists_the_valid_entries_ray_by_ray(trailing):
+    """Against a loop over rows and columns: the valid entries, row by row, in column order."""
+    g = torch.Generator().manual_seed(3)
+    valid = torch.rand(5, 7, generator=g) < 0.5
+    x = torch.randn(5, 7, *trailing, generator=g, dtype=F64)
+    ref = [x[r, c] for r in range(5) for c in range(7) if valid[r, c]]
+    assert torch.equal(gather_packed(x, packed_index(valid)), torch.stack(ref))
 
 
 def test_packed_crossing_never_pairs_samples_of_two_rays():

@@ -6,10 +6,10 @@ A query point is described by the 8 vertex ids of the voxel that owns it and its
 ``prod_a (u_a if o_a == 1 else 1 - u_a)``. Gradients reach both the values and ``uvw`` (the latter is
 what lets a pose receive gradients through the sample positions).
 
-``interpolate`` gathers and blends in one pass (``blend``: ``F.embedding_bag`` with per-sample
-weights, a hand-written backward) instead of materialising the (N, 8, C) corner values: for the
-16 colour features the forward alone is 8x faster on CPU (docs/results.md, "2026-12-17 (late
-night)"). ``interpolate_corners`` is the plain-autograd form, kept where the corner values are
+``interpolate`` gathers and blends in one pass (``F.embedding_bag`` with per-sample weights)
+and has a hand-written backward, to the values and to ``uvw``, instead of materialising the
+(N, 8, C) corner values: for the 16 colour features the forward alone is 8x faster on CPU
+(docs/results.md, "2026-12-17 (late night)"). ``interpolate_corners`` is the plain-autograd form, kept where the corner values are
 transformed before blending (the ``pre`` activation).
 """
 
@@ -19,7 +19,24 @@ import torch
 from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
-__all__ = ["blend", "interpolate", "interpolate_corners", "trilinear_weights"]
+__all__ = ["interpolate", "interpolate_corners", "trilinear_weights"]
+
+
+def _axis_pairs(uvw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per axis, the weights (1 - u, u) of offsets 0 and 1: three pairs of (N,) tensors."""
+    return [(1.0 - u, u) for u in uvw.unbind(1)]
+
+
+def _corner_products(pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """(N, 8) products px[ox] * py[oy] * pz[oz] in corner order c = 4*ox + 2*oy + oz, from three
+    pairs of (N,) factors. Column by column into one tensor: broadcasting over (N, 2, 2, 2) is several
+    times slower on CPU (its innermost dimension is 2), and stacking the columns 2x slower."""
+    (x0, x1), (y0, y1), (z0, z1) = pairs
+    out = x0.new_empty(x0.shape[0], 8)
+    for i, p in enumerate((x0 * y0, x0 * y1, x1 * y0, x1 * y1)):
+        out[:, 2 * i] = p * z0
+        out[:, 2 * i + 1] = p * z1
+    return out
 
 
 def trilinear_weights(uvw: torch.Tensor) -> torch.Tensor:
@@ -34,11 +51,16 @@ def trilinear_weights(uvw: torch.Tensor) -> torch.Tensor:
             f"trilinear_weights: uvw must be (N, 3) float, got shape {tuple(uvw.shape)} "
             f"dtype {uvw.dtype}"
         )
-    # (N, 3, 2): per axis, the weight of offset 0 and offset 1.
-    per_axis = torch.stack([1.0 - uvw, uvw], dim=-1)
-    wx, wy, wz = per_axis.unbind(1)
-    # Outer product indexed [ox, oy, oz]; flattening row-major gives c = 4*ox + 2*oy + oz.
-    return (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)
+    return _corner_products(_axis_pairs(uvw))
+
+
+def _weight_derivatives(uvw: torch.Tensor) -> list[torch.Tensor]:
+    """d trilinear_weights / d uvw[:, a] for a = 0, 1, 2: three (N, 8) tensors (the weights with
+    axis a's pair (1 - u, u) replaced by its derivative (-1, 1))."""
+    pairs = _axis_pairs(uvw)
+    one = torch.ones_like(uvw[:, 0])
+    slope = (-one, one)
+    return [_corner_products([slope if b == a else pairs[b] for b in range(3)]) for a in range(3)]
 
 
 def interpolate_corners(corners: torch.Tensor, uvw: torch.Tensor) -> torch.Tensor:
@@ -81,50 +103,43 @@ def interpolate(values: torch.Tensor, vertex_ids: torch.Tensor, uvw: torch.Tenso
         raise ValueError(
             f"interpolate: uvw must be ({vertex_ids.shape[0]}, 3), got {tuple(uvw.shape)}"
         )
-    return blend(values, vertex_ids, trilinear_weights(uvw).to(values.dtype))
+    return _Trilinear.apply(values, vertex_ids, uvw.to(values.dtype))
 
 
-class _Blend(torch.autograd.Function):
-    """sum_c weights[n, c] * values[ids[n, c]] without the (N, 8, C) corner tensor in the forward.
-    embedding_bag's own backward to per-sample weights is slower than this one on CPU, and the
-    values' gradient here is index_add, as index_select's backward is."""
+class _Trilinear(torch.autograd.Function):
+    """sum_c w_c(uvw) * values[ids[:, c]] without the (N, 8, C) corner tensor, forward or backward.
+
+    The values' gradient is index_add, as index_select's backward is. The gradient to uvw is
+    sum_c (dw_c / du_a) <values[ids[:, c]], grad> per axis a: an embedding_bag of the values with
+    the weights' derivatives, dotted with grad. Autograd through the weights instead took most of
+    a mapping iteration's backward (broadcast products and sums over (N, 2, 2, 2), then the
+    (N, 8, C) corner gather); this is several times faster (docs/results.md, "2026-12-18")."""
 
     @staticmethod
-    def forward(ctx, values, ids, weights):
-        ctx.save_for_backward(values, ids, weights)
+    def forward(ctx, values, ids, uvw):
+        weights = trilinear_weights(uvw)
+        ctx.save_for_backward(values, ids, uvw, weights)
         return F.embedding_bag(ids, values, per_sample_weights=weights, mode="sum")
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad):
-        values, ids, weights = ctx.saved_tensors
-        flat = ids.reshape(-1)
-        grad_values = grad_weights = None
+        values, ids, uvw, weights = ctx.saved_tensors
+        grad_values = grad_uvw = None
         if ctx.needs_input_grad[0]:
-            per_corner = (weights[:, :, None] * grad[:, None, :]).reshape(-1, values.shape[1])
-            grad_values = torch.zeros_like(values).index_add_(0, flat, per_corner)
-        if ctx.needs_input_grad[2]:
-            corners = values.index_select(0, flat).reshape(*ids.shape, values.shape[1])
-            # One channel (the SDF): a product. More: a batched dot product, which builds no
-            # (N, 8, C) temporary (4x faster than multiplying and summing at 16 channels).
+            grad_values = torch.zeros_like(values)
             if values.shape[1] == 1:
-                grad_weights = corners[..., 0] * grad
+                grad_values.index_add_(0, ids.reshape(-1), (weights * grad).reshape(-1, 1))
             else:
-                grad_weights = torch.bmm(corners, grad[:, :, None])[..., 0]
-        return grad_values, None, grad_weights
-
-
-def blend(values: torch.Tensor, vertex_ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Weighted sum of per-vertex values over each point's corners (the fused gather and blend).
-
-    values: (V, C) per-vertex values; vertex_ids: (N, K) int64 in [0, V) (not range-checked: the
-    rendering hot path); weights: (N, K) of values' dtype and device. Returns (N, C),
-    ``sum_k weights[:, k, None] * values[vertex_ids[:, k]]``, differentiable (once) with respect to
-    values and weights.
-    """
-    if weights.shape != vertex_ids.shape or weights.dtype != values.dtype:
-        raise ValueError(
-            f"blend: weights must be {tuple(vertex_ids.shape)} {values.dtype}, got "
-            f"{tuple(weights.shape)} {weights.dtype}"
-        )
-    return _Blend.apply(values, vertex_ids, weights)
+                # Corner by corner: one (N * 8, C) product to add is 2x slower on CPU.
+                for c in range(8):
+                    grad_values.index_add_(0, ids[:, c], grad * weights[:, c : c + 1])
+        if ctx.needs_input_grad[2]:
+            grad_uvw = torch.stack(
+                [
+                    (F.embedding_bag(ids, values, per_sample_weights=d, mode="sum") * grad).sum(1)
+                    for d in _weight_derivatives(uvw)
+                ],
+                dim=1,
+            )
+        return grad_values, None, grad_uvw

@@ -80,8 +80,8 @@ def _sdf_band(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The SDF targets depth_gt - t (N,) and the samples inside the truncation band (N,) bool
     of the rays `rays` (R,) bool."""
-    target = depth_gt[ray] - t
-    return target, rays[ray] & (target.abs() < truncation)
+    target = depth_gt.index_select(0, ray) - t
+    return target, rays.index_select(0, ray) & (target.abs() < truncation)
 
 
 def _in_front(
@@ -92,7 +92,7 @@ def _in_front(
     rays: torch.Tensor,
 ) -> torch.Tensor:
     """The samples (N,) bool of the rays `rays` (R,) bool in front of the truncation band."""
-    return rays[ray] & (t < depth_gt[ray] - truncation)
+    return rays.index_select(0, ray) & (t < depth_gt.index_select(0, ray) - truncation)
 
 
 def _check_samples(

@@ -148,7 +148,7 @@ def _owners(hmv: VoxelLookup, pieces: LatticeSegments) -> tuple[torch.Tensor, to
     level = torch.full(shape, -1, dtype=torch.int64, device=pieces.valid.device)
     vid = torch.full_like(level, -1)
     idx = torch.nonzero(pieces.valid.reshape(-1)).squeeze(1)
-    dense_keys = pieces.keys.reshape(-1, 3)[idx]
+    dense_keys = pieces.keys.reshape(-1, 3).index_select(0, idx)
     dense = hmv.lookup_voxels(1, dense_keys).to(level.device)
     rest = dense < 0
     sparse = hmv.lookup_voxels(0, dense_keys[rest] >> 1).to(level.device)
@@ -180,7 +180,8 @@ def ray_intervals(
         coarse = lattice_segments(o, d, near, far, hmv.voxel_size)  # checks the rays
         flat = torch.nonzero(coarse.valid.reshape(-1)).squeeze(1)
         occupied = torch.zeros_like(coarse.valid)
-        hit = hmv.coarse_occupied(coarse.keys.reshape(-1, 3)[flat]).to(occupied.device)
+        hit = hmv.coarse_occupied(coarse.keys.reshape(-1, 3).index_select(0, flat))
+        hit = hit.to(occupied.device)
         occupied.view(-1)[flat] = hit
         index, packed = pack_valid(occupied)
         coarse = LatticeSegments(
@@ -235,19 +236,20 @@ def _grid_samples(
     first = torch.cumsum(count, 0) - count  # flat position of each interval's first candidate
     run, lo, hi = _runs(iv)
     # Per-interval values gathered to the samples in two passes (floats, integers), not one each.
-    reals = torch.stack([j0, step, iv.t_in, iv.t_out, lo, hi], dim=2).reshape(r * k, 6)[interval]
+    reals = torch.stack([j0, step, iv.t_in, iv.t_out, lo, hi], dim=2).reshape(r * k, 6)
     ints = torch.stack([first.view(r, k), iv.level, iv.voxel_id, run], dim=2).reshape(r * k, 4)
-    ints = ints[interval]
+    reals, ints = reals.index_select(0, interval), ints.index_select(0, interval)
     row = interval // max(k, 1)
     m = (torch.arange(interval.numel(), device=u.device) - ints[:, 0]).to(u.dtype)
-    t = (reals[:, 0] + m + u[row]) * reals[:, 1]
+    t = (reals[:, 0] + m + u.index_select(0, row)) * reals[:, 1]
     # The grid arithmetic can round a candidate to just outside its interval.
     ok = (t >= reals[:, 2]) & (t < reals[:, 3])
     if not bool(ok.all()):
         row, t, reals, ints = row[ok], t[ok], reals[ok], ints[ok]
     per_row = torch.bincount(row, minlength=r)
     width = int(per_row.max()) if r else 0
-    col = torch.arange(row.numel(), device=u.device) - (torch.cumsum(per_row, 0) - per_row)[row]
+    start = torch.cumsum(per_row, 0) - per_row
+    col = torch.arange(row.numel(), device=u.device) - start.index_select(0, row)
     flat = row * width + col
     valid = torch.zeros(r * width, dtype=torch.bool, device=u.device)
     valid[flat] = True
@@ -326,8 +328,8 @@ def sample_rays(
         index, valid = _thin(g.pop("valid"), max_samples)
         g = {name: _gather(x, index) for name, x in g.items()}
         keep = torch.nonzero(valid.any(dim=1)).squeeze(1)
-        g = {name: x[keep] for name, x in g.items()}
-        valid = valid[keep]
+        g = {name: x.index_select(0, keep) for name, x in g.items()}
+        valid = valid.index_select(0, keep)
         delta = _cell_lengths(g["t"], valid, g["run"], g["run_lo"], g["run_hi"])
         last = valid.sum(dim=1, keepdim=True).clamp_min(1) - 1
         t = torch.where(valid, g["t"], torch.gather(g["t"], 1, last))
@@ -360,7 +362,7 @@ def relocate_samples(
     """
     with torch.no_grad():
         kept, valid, t = samples.ray_index, samples.valid, samples.t
-        o, d = rays_o.detach()[kept], rays_d.detach()[kept]
+        o, d = rays_o.detach().index_select(0, kept), rays_d.detach().index_select(0, kept)
         level = torch.full_like(samples.level, -1)
         vid = torch.full_like(samples.voxel_id, -1)
         points = o[:, None, :] + t[..., None] * d[:, None, :]

@@ -42,6 +42,7 @@ __all__ = [
     "corner_ids",
     "first_crossing",
     "first_crossing_packed",
+    "gather_packed",
     "packed_index",
     "ray_sum",
     "render_packed",
@@ -130,6 +131,14 @@ def packed_index(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.nonzero(valid, as_tuple=True)
 
 
+def gather_packed(x: torch.Tensor, at: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """``x[at]``: per-sample values x (R, S, ...) of the padded layout at the packed positions
+    ``at = packed_index(valid)``, (N, ...). A flat index_select: advanced indexing with index
+    tensors is about 3x slower on CPU (docs/results.md, "2026-12-18")."""
+    r, s = x.shape[:2]
+    return x.reshape(r * s, *x.shape[2:]).index_select(0, at[0] * s + at[1])
+
+
 def first_crossing_packed(
     sdf: torch.Tensor, t: torch.Tensor, ray: torch.Tensor, n_rays: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -161,7 +170,7 @@ def first_crossing(
     Returns (t_cross (R,) metres along the ray, 0 where none; found (R,) bool). Not differentiable.
     """
     at = packed_index(valid)
-    return first_crossing_packed(sdf[at], t[at], at[0], sdf.shape[0])
+    return first_crossing_packed(gather_packed(sdf, at), gather_packed(t, at), at[0], sdf.shape[0])
 
 
 def _band_coverage(
@@ -279,7 +288,9 @@ def render_packed(
         t_cross, found = (
             first_crossing_packed(sdf, t, ray, n_rays) if crossing is None else crossing
         )
-        quad = quad * _band_coverage(t, delta, surface_band, t_cross[ray], found[ray])
+        quad = quad * _band_coverage(
+            t, delta, surface_band, t_cross.index_select(0, ray), found.index_select(0, ray)
+        )
     used = quad > 0
     log_w = _log_weights(sdf, truncation) + torch.log(
         torch.where(used, quad, torch.ones_like(quad))
@@ -289,7 +300,7 @@ def render_packed(
     top = top.scatter_reduce(0, ray, log_w.detach(), "amax")
     ok = torch.isfinite(top)
     # The shift is one constant per ray: the normalised sums below do not depend on it.
-    rel = torch.exp(log_w - torch.where(ok, top, torch.zeros_like(top))[ray])
+    rel = torch.exp(log_w - torch.where(ok, top, torch.zeros_like(top)).index_select(0, ray))
     rel_sum = ray_sum(rel, ray, n_rays).clamp_min(1.0)  # >= 1 (the top sample) wherever ok
     depth = torch.where(ok, ray_sum(rel * t, ray, n_rays) / rel_sum, torch.zeros_like(rel_sum))
     color = ray_sum(rel[:, None] * rgb, ray, n_rays) / rel_sum[:, None]
@@ -324,13 +335,13 @@ def render_rays(
         raise ValueError(f"render_rays: delta must be {tuple(sdf.shape)}, got {tuple(delta.shape)}")
     at = packed_index(valid)
     out = render_packed(
-        sdf[at],
-        rgb[at],
-        t[at],
+        gather_packed(sdf, at),
+        gather_packed(rgb, at),
+        gather_packed(t, at),
         at[0],
         sdf.shape[0],
         truncation,
-        None if delta is None else delta[at],
+        None if delta is None else gather_packed(delta, at),
         surface_band,
         crossing,
     )
@@ -361,10 +372,10 @@ def render_samples(
     kept, t = samples.ray_index, samples.t
     at = packed_index(samples.valid)
     ray, n_rays = at[0], t.shape[0]
-    t, delta = t[at], samples.delta[at]
-    origin = kept[ray]
-    points = rays_o[origin] + t[:, None] * rays_d[origin]
-    level, vid = samples.level[at], samples.voxel_id[at]
+    t, delta = gather_packed(t, at), gather_packed(samples.delta, at)
+    origin = kept.index_select(0, ray)
+    points = rays_o.index_select(0, origin) + t[:, None] * rays_d.index_select(0, origin)
+    level, vid = gather_packed(samples.level, at), gather_packed(samples.voxel_id, at)
     ids, rows = corner_ids(hmv, field, level, vid)
     uvw = hmv.local_coords(points, level, vid)
     sdf = field.query_sdf(ids, uvw, rows)
@@ -377,12 +388,13 @@ def render_samples(
         half = 0.5 * delta
         # Inclusive edges: a superset of render_packed's band (whose edge samples weigh 0). Keep
         # it so: the decoder's batch size changes float rounding and with it the trajectories.
-        near_band = (t + half >= (t_cross - surface_band)[ray]) & (
-            t - half <= (t_cross + surface_band)[ray]
+        near_band = (t + half >= (t_cross - surface_band).index_select(0, ray)) & (
+            t - half <= (t_cross + surface_band).index_select(0, ray)
         )
-        pick = near_band | ~found[ray]
-        rgb = t.new_zeros(t.shape[0], 3)
-        rgb[pick] = field.query_color(ids[pick], uvw[pick], rows)
+        pick = torch.nonzero(near_band | ~found.index_select(0, ray)).squeeze(1)
+        rgb = t.new_zeros(t.shape[0], 3).index_put(
+            (pick,), field.query_color(ids.index_select(0, pick), uvw.index_select(0, pick), rows)
+        )
     out = render_packed(
         sdf, rgb, t, ray, n_rays, truncation, delta, surface_band=surface_band, crossing=crossing
     )

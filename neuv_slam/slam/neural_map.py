@@ -19,7 +19,7 @@ from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, ray_losses, total_loss
 from neuv_slam.render.raycast import clip_to_box
 from neuv_slam.render.sampling import RaySamples, relocate_samples, sample_rays
-from neuv_slam.render.volume import RenderOut, render_samples
+from neuv_slam.render.volume import RenderOut, gather_packed, render_samples
 from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
@@ -221,7 +221,7 @@ class NeuralMap:
         far, near = self.train_far(rays.t_gt), self.train_near(rays.t_gt)
         rr = self.render(rays.rays_o, rays.rays_d, far, jitter, near, moved)
         k = rr.kept
-        t_gt = rays.t_gt[k]
+        t_gt = rays.t_gt.index_select(0, k)
         mask = torch.ones_like(t_gt, dtype=torch.bool)
         resid_median = None
         if outlier_factor > 0 and k.numel() > 0:
@@ -231,9 +231,9 @@ class NeuralMap:
         args = (
             rr.out,
             rr.sdf,
-            rr.samples.t[rr.at],
+            gather_packed(rr.samples.t, rr.at),
             rr.at[0],
-            rays.rgb_gt[k],
+            rays.rgb_gt.index_select(0, k),
             t_gt,
             self.render_cfg.truncation,
             LossWeights(**dataclasses.asdict(loss_cfg), color_norm=color_norm),
@@ -251,11 +251,12 @@ class NeuralMap:
         self,
         c2w: torch.Tensor,
         intrinsics,
-        chunk: int = 8192,
+        chunk: int = 2048,
         max_depth: float | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Render a full view: c2w (4, 4). Returns rgb (H, W, 3) in [0, 1] and z-depth (H, W) metres
-        (0 where the ray hit no voxel).
+        (0 where the ray hit no voxel). chunk: rays rendered at once; 2048 (some 90k samples) renders
+        a view 1.17x faster on CPU than 8192, whose larger temporaries glibc maps afresh each time.
 
         Rays are first cut to the map's bounding box, slightly enlarged: the cut parts hold no
         voxel, so the samples, and the image, are those of the uncut rays; only the lattice
