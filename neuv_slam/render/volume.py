@@ -132,9 +132,8 @@ def packed_index(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def gather_packed(x: torch.Tensor, at: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """``x[at]``: per-sample values x (R, S, ...) of the padded layout at the packed positions
-    ``at = packed_index(valid)``, (N, ...). A flat index_select: advanced indexing with index
-    tensors is about 3x slower on CPU (docs/results.md, "2026-12-18")."""
+    """``x[at]`` (N, ...) of padded per-sample values x (R, S, ...), at = ``packed_index``; an
+    index_select, as indexing with index tensors is 3x slower on CPU (docs/results.md)."""
     r, s = x.shape[:2]
     return x.reshape(r * s, *x.shape[2:]).index_select(0, at[0] * s + at[1])
 
