@@ -101,7 +101,7 @@ def icp_step(
     inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     # One gather of points, normals and validity; points without a match get weight 0 instead of
     # being compacted away (fewer passes over the points).
-    hit = dst.reshape(h * w, 7)[(v.clamp(0, h - 1) * w + u.clamp(0, w - 1))]
+    hit = dst.reshape(h * w, 7).index_select(0, v.clamp(0, h - 1) * w + u.clamp(0, w - 1))
     q, n = hit[:, :3], hit[:, 3:6]
     diff = x - q
     ok = inside & (hit[:, 6] > 0) & (_dot(diff, diff) < max_dist**2)
