@@ -9,8 +9,8 @@ what lets a pose receive gradients through the sample positions).
 ``interpolate`` gathers and blends in one pass (``F.embedding_bag`` with per-sample weights)
 and has a hand-written backward, to the values and to ``uvw``, instead of materialising the
 (N, 8, C) corner values: for the 16 colour features the forward alone is 8x faster on CPU
-(docs/results.md, "2026-12-17 (late night)"). ``interpolate_corners`` is the plain-autograd form, kept where the corner values are
-transformed before blending (the ``pre`` activation).
+(docs/results.md, "2026-12-17 (late night)"). ``interpolate_corners`` is the plain-autograd
+form, kept where the corner values are transformed before blending (the ``pre`` activation).
 """
 
 from __future__ import annotations
@@ -111,9 +111,9 @@ class _Trilinear(torch.autograd.Function):
 
     The values' gradient is index_add, as index_select's backward is. The gradient to uvw is
     sum_c (dw_c / du_a) <values[ids[:, c]], grad> per axis a: an embedding_bag of the values with
-    the weights' derivatives, dotted with grad. Autograd through the weights instead took most of
-    a mapping iteration's backward (broadcast products and sums over (N, 2, 2, 2), then the
-    (N, 8, C) corner gather); this is several times faster (docs/results.md, "2026-12-18")."""
+    the weights' derivatives, dotted with grad. Autograd through the weights instead (broadcast
+    products and sums over (N, 2, 2, 2), then the (N, 8, C) corner gather) took about a third of
+    a base mapping iteration (docs/results.md, "2026-12-18")."""
 
     @staticmethod
     def forward(ctx, values, ids, uvw):
