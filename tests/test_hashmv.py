@@ -344,6 +344,9 @@ def test_voxel_vertex_rows_is_a_compact_form_of_voxel_vertex_ids():
     level = torch.randint(0, 2, (500,), generator=g)
     n_at = torch.where(level == 1, m.num_dense, m.num_sparse)
     vid = (torch.rand(500, generator=g) * n_at).long()
+    # ... in runs, as a ray's samples inside one voxel come (merged before the sort).
+    reps = torch.randint(1, 6, (500,), generator=g)
+    level, vid = level.repeat_interleave(reps), vid.repeat_interleave(reps)
     rows, local = m.voxel_vertex_rows(level, vid)
     full = m.voxel_vertex_ids(level, vid)
     assert torch.equal(rows[local], full)

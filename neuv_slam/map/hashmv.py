@@ -290,11 +290,14 @@ class HashMV:
         level, voxel_id: (N,) int64 as in ``voxel_vertex_ids`` (repeats allowed: one entry per sample).
         Returns rows (U,) int64, the distinct vertex ids, ascending; local (N, 8) int64 indices into
         rows. Training gathers only these U rows, so its cost follows the batch, not the map.
-        Deduplicating voxels before vertices keeps the sort at (voxels touched x 8), not (N x 8).
+        Deduplicating voxels before vertices keeps the sort at (voxels touched x 8), not (N x 8);
+        runs of equal entries (a ray's samples inside one voxel) are merged before that sort.
         """
         level, voxel_id = level.to(self.device), voxel_id.to(self.device)
         self._check_voxels(level, voxel_id, "voxel_vertex_rows")
-        voxels, per_entry = torch.unique(2 * voxel_id + level, return_inverse=True)
+        runs, per_entry = torch.unique_consecutive(2 * voxel_id + level, return_inverse=True)
+        voxels, per_run = torch.unique(runs, return_inverse=True)
+        per_entry = per_run.index_select(0, per_entry)
         rows, per_corner = torch.unique(self._index.vertices_at(voxels), return_inverse=True)
         return rows, per_corner[per_entry]
 
