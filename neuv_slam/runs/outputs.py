@@ -85,8 +85,8 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
     picks = np.unique(np.linspace(0, n - 1, cfg.output.render_frames).round().astype(int))
     psnrs = {}
     for p in picks:
-        frame = dataset[int(p)] if traj.indices[p] == dataset[int(p)].index else None
-        if frame is None:
+        frame = dataset[int(p)]
+        if traj.indices[p] != frame.index:
             continue
         k = frame.intrinsics
         factor = max(1, int(np.ceil(k.width / 320)))
