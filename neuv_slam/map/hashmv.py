@@ -297,9 +297,8 @@ class HashMV:
         self._check_voxels(level, voxel_id, "voxel_vertex_rows")
         runs, per_entry = torch.unique_consecutive(2 * voxel_id + level, return_inverse=True)
         voxels, per_run = torch.unique(runs, return_inverse=True)
-        per_entry = per_run.index_select(0, per_entry)
         rows, per_corner = torch.unique(self._index.vertices_at(voxels), return_inverse=True)
-        return rows, per_corner[per_entry]
+        return rows, per_corner[per_run.index_select(0, per_entry)]
 
     def local_coords(
         self, points: torch.Tensor, level: torch.Tensor, voxel_id: torch.Tensor
