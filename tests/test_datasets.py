@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 import neuv_slam.datasets as datasets_module
 from neuv_slam.config import DataConfig, load_config
 from neuv_slam.datasets import DatasetError, Frame, make_dataset, register_dataset
+from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.datasets.tum import associate, read_tum_list, read_tum_trajectory
 from neuv_slam.geometry import backproject_depth, transform_points
 
@@ -279,3 +280,12 @@ def test_register_dataset_rejects_non_datasets_and_duplicates():
     assert register_dataset("replica")(ReplicaDataset) is ReplicaDataset
     with pytest.raises(ValueError, match="already registered"):
         register_dataset("replica")(TUMDataset)
+
+
+def test_shrink_factor_is_the_smallest_dividing_factor_within_the_width():
+    """Against a search over every factor: the previews, the live view and the model start all
+    shrink frames with it."""
+    for w, h, max_w in [(640, 480, 320), (640, 480, 160), (1200, 680, 320), (90, 60, 400)]:
+        k = Intrinsics(500.0, 500.0, w / 2, h / 2, w, h)
+        ref = next(f for f in range(1, w + 1) if w // f <= max_w and w % f == 0 and h % f == 0)
+        assert k.shrink_factor(max_w) == ref

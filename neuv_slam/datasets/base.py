@@ -43,11 +43,27 @@ __all__ = [
     "RGBDDataset",
     "RawImages",
     "check_rigid",
+    "downscale_rgbd",
     "read_depth",
     "read_pose_lines",
     "read_rgb",
     "read_text",
 ]
+
+
+def downscale_rgbd(
+    rgb: np.ndarray, depth: np.ndarray, factor: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """An (H, W, 3) colour and (H, W) depth image shrunk by the integer factor, as the loaders
+    shrink frames (data.downscale), to (H // factor, W // factor) where factor divides the sides.
+
+    INTER_AREA averages each block of colour: anti-aliased, centred like the scaled intrinsics.
+    Depth takes one real sample per block (the one nearest its centre): averaging would mix
+    surfaces across depth edges into points that exist nowhere and pull holes (0) inwards.
+    """
+    h, w = depth.shape
+    rgb = cv2.resize(rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    return rgb, depth[factor // 2 :: factor, factor // 2 :: factor]
 
 
 class RGBDDataset(abc.ABC):
@@ -327,14 +343,8 @@ class RGBDDataset(abc.ABC):
         c = self.cfg.crop_edge
         if c:
             rgb, depth = rgb[c:-c, c:-c], depth[c:-c, c:-c]
-        ds = self.cfg.downscale
-        if ds > 1:
-            h, w = depth.shape
-            # INTER_AREA averages each k x k block: anti-aliased, centred like the scaled intrinsics.
-            rgb = cv2.resize(rgb, (w // ds, h // ds), interpolation=cv2.INTER_AREA)
-            # Depth takes one real sample per block (the one nearest its centre): averaging would mix
-            # surfaces across depth edges into points that exist nowhere and pull holes (0) inwards.
-            depth = depth[ds // 2 :: ds, ds // 2 :: ds]
+        if self.cfg.downscale > 1:
+            rgb, depth = downscale_rgbd(rgb, depth, self.cfg.downscale)
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         if self.cfg.max_depth > 0:
             depth[depth > self.cfg.max_depth] = 0.0

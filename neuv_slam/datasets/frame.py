@@ -31,6 +31,14 @@ class Intrinsics:
             self.height // k,
         )
 
+    def shrink_factor(self, max_width: int) -> int:
+        """The smallest integer factor >= 1 that shrinks the image to at most max_width px wide
+        and divides both of its sides (so that ``downscaled`` describes whole pixels)."""
+        factor = max(1, -(-self.width // max_width))
+        while self.width % factor or self.height % factor:
+            factor += 1
+        return factor
+
     def matrix(self) -> np.ndarray:
         """(3, 3) float64 camera matrix K."""
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)

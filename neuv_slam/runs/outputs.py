@@ -89,9 +89,7 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
         if traj.indices[p] != frame.index:
             continue
         k = frame.intrinsics
-        factor = max(1, int(np.ceil(k.width / 320)))
-        while k.width % factor or k.height % factor:
-            factor += 1
+        factor = k.shrink_factor(320)
         ks = k.downscaled(factor)
         rgb, depth = system_nmap.render_image(torch.as_tensor(traj.c2w[p]), ks)
         ref_rgb = frame.rgb[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]

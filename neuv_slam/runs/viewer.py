@@ -52,14 +52,6 @@ def open_viewer(cfg: Config, out_dir: Path) -> NoViewer:
     return RerunViewer(cfg, path, spawn=out.viewer == "rerun")
 
 
-def _factor(k: Intrinsics, width: int) -> int:
-    """Smallest integer shrink that brings k.width to at most `width` and divides the size."""
-    f = max(1, -(-k.width // width))
-    while k.width % f or k.height % f:
-        f += 1
-    return f
-
-
 class RerunViewer(NoViewer):
     """Logs each frame to a rerun recording: a spawned viewer, a .rrd file, or both."""
 
@@ -84,7 +76,7 @@ class RerunViewer(NoViewer):
         rr, rec = self.rr, self.rec
         n = system.frames_done
         rec.set_time("frame", sequence=n - 1)
-        f = _factor(frame.intrinsics, LOGGED_WIDTH)
+        f = frame.intrinsics.shrink_factor(LOGGED_WIDTH)
         k = frame.intrinsics.downscaled(f)
         if not self._static_done:
             self._log_camera(k)
@@ -135,7 +127,7 @@ class RerunViewer(NoViewer):
 
     def _log_render(self, system: SlamSystem, k: Intrinsics, c2w: np.ndarray) -> None:
         rr = self.rr
-        ks = k.downscaled(_factor(k, RENDERED_WIDTH))
+        ks = k.downscaled(k.shrink_factor(RENDERED_WIDTH))
         with torch.no_grad():
             rgb, depth = system.nmap.render_image(torch.as_tensor(c2w), ks)
         rgb8 = (rgb.clamp(0, 1) * 255).to(torch.uint8).cpu().numpy()

@@ -14,17 +14,14 @@ optional (``tracking.model_start``).
 
 from __future__ import annotations
 
-import math
-
-import cv2
 import numpy as np
 import torch
 
-from neuv_slam.datasets.frame import Intrinsics
+from neuv_slam.datasets.base import downscale_rgbd
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData
 
-__all__ = ["MAX_WIDTH", "MIN_RENDERED", "model_start", "require_open3d", "view_factor"]
+__all__ = ["MAX_WIDTH", "MIN_RENDERED", "model_start", "require_open3d"]
 
 # Iterations per pyramid level, coarse to fine (Open3D's order): three levels of a 160 px view.
 LEVEL_ITERS = (20, 10, 5)
@@ -47,15 +44,6 @@ def require_open3d(key: str):
     return open3d
 
 
-def view_factor(k: Intrinsics, max_width: int = MAX_WIDTH) -> int:
-    """The smallest integer factor >= 1 that shrinks the image to at most max_width px and divides
-    both of its sides (so the downscaled intrinsics describe whole pixels)."""
-    factor = max(1, math.ceil(k.width / max_width))
-    while k.width % factor or k.height % factor:
-        factor += 1
-    return factor
-
-
 def _rgbd(o3d, rgb: np.ndarray, depth: np.ndarray):
     color = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(rgb, dtype=np.float32)))
     z = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
@@ -66,11 +54,11 @@ def model_start(nmap: NeuralMap, frame: FrameData, c2w: torch.Tensor) -> torch.T
     """The pose (4, 4) c2w of the frame aligned to the map's view from guess c2w (4, 4), or None
     where the view holds too little of the map (MIN_RENDERED) or the odometry found no overlap.
 
-    The frame is shrunk as the dataset loader does (colour averaged over each block, depth one
-    sample per block) to the view's size.
+    The frame is shrunk as the dataset loaders do (datasets.base.downscale_rgbd) to the view's
+    size.
     """
     o3d = require_open3d("tracking.model_start")
-    f = view_factor(frame.intrinsics)
+    f = frame.intrinsics.shrink_factor(MAX_WIDTH)
     k = frame.intrinsics.downscaled(f) if f > 1 else frame.intrinsics
     rgb_view, depth_view = nmap.render_image(c2w, k)
     depth_view = depth_view.cpu().numpy()
@@ -79,8 +67,7 @@ def model_start(nmap: NeuralMap, frame: FrameData, c2w: torch.Tensor) -> torch.T
     rgb = frame.rgb.cpu().numpy()
     depth = frame.depth.cpu().numpy()
     if f > 1:
-        rgb = cv2.resize(rgb, (k.width, k.height), interpolation=cv2.INTER_AREA)
-        depth = depth[f // 2 :: f, f // 2 :: f][: k.height, : k.width]
+        rgb, depth = downscale_rgbd(rgb, depth, f)
     odometry = o3d.t.pipelines.odometry
     result = odometry.rgbd_odometry_multi_scale(
         _rgbd(o3d, rgb, depth),
