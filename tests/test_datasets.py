@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 import neuv_slam.datasets as datasets_module
 from neuv_slam.config import DataConfig, load_config
 from neuv_slam.datasets import DatasetError, Frame, make_dataset, register_dataset
+from neuv_slam.datasets.base import downscale_rgbd
 from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.datasets.tum import associate, read_tum_list, read_tum_trajectory
 from neuv_slam.geometry import backproject_depth, transform_points
@@ -284,8 +285,19 @@ def test_register_dataset_rejects_non_datasets_and_duplicates():
 
 def test_shrink_factor_is_the_smallest_dividing_factor_within_the_width():
     """Against a search over every factor: the previews, the live view and the model start all
-    shrink frames with it."""
+    shrink frames with it. Sizes without a common divisor in reach (a 1241 x 376 camera) get the
+    smallest factor that fits instead of a search without end."""
     for w, h, max_w in [(640, 480, 320), (640, 480, 160), (1200, 680, 320), (90, 60, 400)]:
         k = Intrinsics(500.0, 500.0, w / 2, h / 2, w, h)
         ref = next(f for f in range(1, w + 1) if w // f <= max_w and w % f == 0 and h % f == 0)
         assert k.shrink_factor(max_w) == ref
+    k = Intrinsics(700.0, 700.0, 620.0, 188.0, 1241, 376)
+    assert k.shrink_factor(320) == 4 and k.downscaled(4).width == 310
+
+
+def test_downscale_rgbd_drops_a_partial_block():
+    rgb = np.random.default_rng(0).uniform(size=(375, 1241, 3)).astype(np.float32)
+    depth = np.arange(375 * 1241, dtype=np.float32).reshape(375, 1241)
+    small_rgb, small_depth = downscale_rgbd(rgb, depth, 4)
+    assert small_rgb.shape == (93, 310, 3) and small_depth.shape == (93, 310)
+    assert small_depth[1, 2] == depth[2 + 4, 2 + 8]  # the sample nearest each block's centre

@@ -55,7 +55,7 @@ def downscale_rgbd(
     rgb: np.ndarray, depth: np.ndarray, factor: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """An (H, W, 3) colour and (H, W) depth image shrunk by the integer factor, as the loaders
-    shrink frames (data.downscale), to (H // factor, W // factor) where factor divides the sides.
+    shrink frames (data.downscale), to (H // factor, W // factor): a last partial block is dropped.
 
     INTER_AREA averages each block of colour: anti-aliased, centred like the scaled intrinsics.
     Depth takes one real sample per block (the one nearest its centre): averaging would mix
@@ -63,7 +63,7 @@ def downscale_rgbd(
     """
     h, w = depth.shape
     rgb = cv2.resize(rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-    return rgb, depth[factor // 2 :: factor, factor // 2 :: factor]
+    return rgb, depth[factor // 2 :: factor, factor // 2 :: factor][: h // factor, : w // factor]
 
 
 class RGBDDataset(abc.ABC):

@@ -32,12 +32,15 @@ class Intrinsics:
         )
 
     def shrink_factor(self, max_width: int) -> int:
-        """The smallest integer factor >= 1 that shrinks the image to at most max_width px wide
-        and divides both of its sides (so that ``downscaled`` describes whole pixels)."""
-        factor = max(1, -(-self.width // max_width))
-        while self.width % factor or self.height % factor:
-            factor += 1
-        return factor
+        """An integer factor that shrinks the image to at most max_width px wide: the smallest
+        one, raised to the next that divides both sides (so that ``downscaled`` describes whole
+        pixels) if one lies within twice it. Else the smallest, and ``downscaled`` drops the last
+        partial block: sizes like 1241 x 376 have no common divisor at all."""
+        least = max(1, -(-self.width // max_width))
+        for factor in range(least, 2 * least + 1):
+            if self.width % factor == 0 and self.height % factor == 0:
+                return factor
+        return least
 
     def matrix(self) -> np.ndarray:
         """(3, 3) float64 camera matrix K."""
