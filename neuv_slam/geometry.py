@@ -72,7 +72,9 @@ def pixel_rays(
     norm = d_cam.norm(dim=-1, keepdim=True)
     d_cam = d_cam / norm
     rays_d = d_cam @ c2w[:3, :3].T
-    rays_o = c2w[:3, 3].expand_as(rays_d)
+    # Materialised: gathering rows of an expanded (stride 0) tensor with index_select is some 15x
+    # slower on CPU than of a contiguous one, and every sample gathers its ray's origin.
+    rays_o = c2w[:3, 3].expand_as(rays_d).contiguous()
     return rays_o, rays_d, d_cam[:, 2]
 
 

@@ -8,6 +8,7 @@ from neuv_slam.geometry import (
     backproject_depth,
     backproject_pixels,
     invert_pose,
+    pixel_rays,
     retract_pose,
     se3_exp,
     se3_log,
@@ -75,3 +76,22 @@ def test_backproject_pixels_equal_the_whole_image_backprojection():
     v = torch.randint(30, (100,), generator=g)
     image = backproject_depth(depth, 50.0, 55.0, 19.5, 14.0)
     assert torch.equal(backproject_pixels(u, v, depth[v, u], 50.0, 55.0, 19.5, 14.0), image[v, u])
+
+
+def test_pixel_rays_against_the_pinhole_model():
+    g = torch.Generator().manual_seed(1)
+    c2w = retract_pose(
+        torch.eye(4, dtype=torch.float64), torch.randn(6, generator=g, dtype=torch.float64)
+    )
+    c2w.requires_grad_(True)
+    u, v = torch.tensor([0, 13, 39]), torch.tensor([0, 7, 29])
+    o, d, z = pixel_rays(u, v, 50.0, 55.0, 19.5, 14.0, c2w)
+    for i in range(3):
+        ray = torch.tensor([(u[i] - 19.5) / 50.0, (v[i] - 14.0) / 55.0, 1.0], dtype=torch.float64)
+        torch.testing.assert_close(d[i], c2w[:3, :3] @ (ray / ray.norm()))
+        torch.testing.assert_close(z[i], 1.0 / ray.norm())
+        assert torch.equal(o[i], c2w[:3, 3])
+    # Rows of an expanded origin would be gathered per sample on a slow path (geometry.pixel_rays).
+    assert o.is_contiguous()
+    o.sum().backward()
+    torch.testing.assert_close(c2w.grad[:3, 3], torch.full((3,), 3.0, dtype=torch.float64))

@@ -62,7 +62,8 @@ def trajectory_plot_data(
 
 def _save(fig: Figure, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig).print_png(str(path))
+    # zlib level 1: 0.1 s less per render plot than the default 6, for files some 16 % larger.
+    FigureCanvasAgg(fig).print_png(str(path), pil_kwargs={"compress_level": 1})
 
 
 def plot_trajectory(
@@ -136,8 +137,22 @@ def save_render_plot(
     """
     data = render_panels(rgb, depth, rgb_ref, depth_ref)
     h, w = depth.shape
-    fig = Figure(figsize=(3 * 3.6 + 1.5, 2 * 3.6 * h / w + 0.6), dpi=100, layout="constrained")
-    ax = fig.subplots(2, 3)
+    fig = Figure(figsize=(3 * 3.6 + 1.5, 2 * 3.6 * h / w + 0.6), dpi=100)
+    # A fixed grid, not a layout engine (constrained layout took 0.2 s more per plot):
+    # panels in columns 0, 1, 4, colour bars in 2 (depth, second row) and 5, 3 keeps the depth
+    # bar's labels off the error panel.
+    grid = fig.add_gridspec(
+        2,
+        6,
+        width_ratios=[1, 1, 0.05, 0.12, 1, 0.05],
+        wspace=0.1,
+        hspace=0.12,
+        left=0.01,
+        right=0.95,
+        bottom=0.02,
+        top=0.93,
+    )
+    ax = np.array([[fig.add_subplot(grid[r, c]) for c in (0, 1, 4)] for r in range(2)])
     ax[0, 0].imshow(np.clip(rgb_ref, 0, 1))
     ax[0, 1].imshow(np.clip(rgb, 0, 1))
     cerr = ax[0, 2].imshow(data["color_error"], cmap="magma", vmin=0, vmax=COLOR_ERROR_CLIP)
@@ -161,9 +176,9 @@ def save_render_plot(
         a.set_title(t, fontsize=9)
         a.set_xticks([])
         a.set_yticks([])
-    fig.colorbar(cerr, ax=ax[0, 2], shrink=0.9, extend="max")
-    fig.colorbar(shown, ax=list(ax[1, :2]), shrink=0.9, label="depth [m]")
-    fig.colorbar(derr, ax=ax[1, 2], shrink=0.9, label="[m]", extend="max")
+    fig.colorbar(cerr, cax=fig.add_subplot(grid[0, 5]), extend="max")
+    fig.colorbar(shown, cax=fig.add_subplot(grid[1, 2]), label="depth [m]")
+    fig.colorbar(derr, cax=fig.add_subplot(grid[1, 5]), label="[m]", extend="max")
     _save(fig, path)
 
 
