@@ -10,6 +10,7 @@ import torch
 
 from neuv_slam.datasets import make_dataset
 from neuv_slam.slam.mapper import refinement_lr_scale
+from neuv_slam.slam.rays import draw_pixels, pixel_pool, sample_pixels
 from neuv_slam.slam.system import SlamSystem
 
 
@@ -235,3 +236,25 @@ def test_a_frame_over_the_voxel_cap_is_not_integrated_nor_mapped(tmp_path_factor
     assert re.search(
         r"frame 0 not integrated .* \d+ new voxels, more than map.max_new_voxels = 50", caplog.text
     )
+
+
+def test_pixel_pool_lists_the_valid_pixels_inside_the_border():
+    g = torch.Generator().manual_seed(0)
+    valid = torch.rand(12, 16, generator=g) > 0.3
+    for border, kept in ((0, 0), (2, 2), (9, 3)):  # 9 is capped at a quarter of 12
+        expected = [
+            r * 16 + c
+            for r in range(12)
+            for c in range(16)
+            if valid[r, c] and kept <= r < 12 - kept and kept <= c < 16 - kept
+        ]
+        pool = pixel_pool(valid, border)
+        assert pool.tolist() == expected
+        u, v = draw_pixels(pool, 16, 50, torch.Generator().manual_seed(1))
+        assert torch.equal(
+            torch.stack([u, v]),
+            torch.stack(sample_pixels(valid, 50, border, torch.Generator().manual_seed(1))),
+        )
+        assert all(r * 16 + c in expected for r, c in zip(v.tolist(), u.tolist(), strict=True))
+    with pytest.raises(ValueError, match="no pixel with valid depth"):
+        pixel_pool(torch.zeros(4, 4, dtype=torch.bool), 0)

@@ -17,7 +17,7 @@ from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.geometry import pixel_rays, retract_pose
 from neuv_slam.slam.neural_map import NeuralMap
-from neuv_slam.slam.rays import FrameData, RayBatch, make_rays, sample_pixels
+from neuv_slam.slam.rays import FrameData, RayBatch, draw_pixels, make_rays, pixel_pool
 
 __all__ = ["Keyframe", "Mapper", "concat_rays", "field_optimizers", "refinement_lr_scale"]
 
@@ -160,7 +160,7 @@ class Mapper:
     def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
         h, w = frame.depth.shape
         n = max(1, int(self.cfg.keyframe_pixel_fraction * h * w))
-        u, v = sample_pixels(frame.valid, n, 0, self.gen)
+        u, v = draw_pixels(pixel_pool(frame.valid, 0), w, n, self.gen)
         return Keyframe(
             frame.index,
             c2w.detach().clone(),
@@ -218,10 +218,12 @@ class Mapper:
         iters = self.cfg.first_iters if first else self.cfg.iters
         n_frames = 1 + len(window)
         per = max(1, self.cfg.rays // n_frames)
+        pool, width = pixel_pool(frame.valid, 0), frame.valid.shape[1]
         for _ in range(iters):
             t0 = time.perf_counter()
-            u, v = sample_pixels(frame.valid, self.cfg.rays - per * len(window), 0, self.gen)
-            batches = [make_rays(frame, u, v, retract_pose(c2w, xi_cur))]
+            u, v = draw_pixels(pool, width, self.cfg.rays - per * len(window), self.gen)
+            # Unrefined, the pose is c2w itself (retract_pose by a zero twist is exact).
+            batches = [make_rays(frame, u, v, retract_pose(c2w, xi_cur) if refine else c2w)]
             for i in window:
                 kf = self.keyframes[i]
                 pose = retract_pose(kf.c2w, xis[i]) if (refine and i in xis) else kf.c2w

@@ -11,7 +11,15 @@ from neuv_slam.datasets.frame import Frame, Intrinsics
 from neuv_slam.geometry import pixel_rays
 from neuv_slam.map.allocation import edge_mask
 
-__all__ = ["FrameData", "RayBatch", "frame_to_device", "make_rays", "sample_pixels"]
+__all__ = [
+    "FrameData",
+    "RayBatch",
+    "draw_pixels",
+    "frame_to_device",
+    "make_rays",
+    "pixel_pool",
+    "sample_pixels",
+]
 
 
 @dataclass
@@ -72,14 +80,12 @@ def frame_to_device(
     )
 
 
-def sample_pixels(
-    valid: torch.Tensor, n: int, border: int, generator: torch.Generator | None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """n pixels drawn uniformly (with replacement) among valid pixels at least `border` px from the edge
-    (border capped at a quarter of the image's smaller side).
+def pixel_pool(valid: torch.Tensor, border: int) -> torch.Tensor:
+    """Flat indices (P,) int64 (row * W + column) of the valid pixels at least `border` px from the
+    edge (border capped at a quarter of the image's smaller side). valid: (H, W) bool.
 
-    valid: (H, W) bool. Returns u (n,), v (n,) int64 column and row.
-    """
+    A frame's pool is the same for every draw from it: the mapper builds it once per mapping step
+    (the scan of a VGA mask cost 1 ms of every iteration)."""
     h, w = valid.shape
     mask = valid.clone()
     # A border meant for VGA-sized frames would swallow a thumbnail: cap it at a quarter of the side.
@@ -92,9 +98,28 @@ def sample_pixels(
     idx = mask.reshape(-1).nonzero().squeeze(1)
     if idx.numel() == 0:
         raise ValueError("no pixel with valid depth to sample rays from")
-    pick = torch.randint(idx.numel(), (n,), generator=generator, device="cpu").to(idx.device)
-    flat = idx[pick]
-    return flat % w, flat // w
+    return idx
+
+
+def draw_pixels(
+    pool: torch.Tensor, width: int, n: int, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """n pixels drawn uniformly (with replacement) from a pixel_pool of an image `width` px wide.
+    Returns u (n,), v (n,) int64 column and row."""
+    pick = torch.randint(pool.numel(), (n,), generator=generator, device="cpu").to(pool.device)
+    flat = pool[pick]
+    return flat % width, flat // width
+
+
+def sample_pixels(
+    valid: torch.Tensor, n: int, border: int, generator: torch.Generator | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """n pixels drawn uniformly (with replacement) among valid pixels at least `border` px from the edge
+    (border capped at a quarter of the image's smaller side).
+
+    valid: (H, W) bool. Returns u (n,), v (n,) int64 column and row.
+    """
+    return draw_pixels(pixel_pool(valid, border), valid.shape[1], n, generator)
 
 
 def make_rays(frame: FrameData, u: torch.Tensor, v: torch.Tensor, c2w: torch.Tensor) -> RayBatch:
