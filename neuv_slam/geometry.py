@@ -14,6 +14,7 @@ __all__ = [
     "pixel_rays",
     "pose_distance",
     "retract_pose",
+    "retract_poses",
     "se3_exp",
     "se3_log",
     "skew",
@@ -160,7 +161,7 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
 
 
 def retract_pose(c2w: torch.Tensor, xi: torch.Tensor, pivot_depth: float = 0.0) -> torch.Tensor:
-    """The pose c2w (4, 4) moved by the twist xi (6,) in the camera's axes, rotating about the
+    """The pose c2w (..., 4, 4) moved by the twist xi (..., 6) in the camera's axes, rotating about the
     point pivot_depth metres ahead on the optical axis: c2w @ P @ exp(xi) @ P^-1, P = translation
     (0, 0, pivot_depth). pivot_depth = 0 is the plain camera-frame update c2w @ exp(xi).
 
@@ -177,6 +178,23 @@ def retract_pose(c2w: torch.Tensor, xi: torch.Tensor, pivot_depth: float = 0.0) 
     back = torch.eye(4, dtype=c2w.dtype, device=c2w.device)
     back[2, 3] = -pivot_depth
     return c2w @ shift @ se3_exp(xi) @ back
+
+
+def retract_poses(
+    poses: list[torch.Tensor], twists: list[torch.Tensor | None]
+) -> list[torch.Tensor]:
+    """poses[k] (4, 4) moved by twists[k] (6,) as retract_pose (None: left as it is), all in one
+    batched call: one se3_exp of (K, 6) costs what one of (6,) does (11 poses with their backward:
+    2 against 19 ms on CPU). The same function as K calls; a run's rounding may differ."""
+    at = [k for k, xi in enumerate(twists) if xi is not None]
+    out = list(poses)
+    if at:
+        moved = retract_pose(
+            torch.stack([poses[k] for k in at]), torch.stack([twists[k] for k in at])
+        )
+        for k, pose in zip(at, moved.unbind(0), strict=True):
+            out[k] = pose
+    return out
 
 
 def se3_log(T: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ from neuv_slam.geometry import (
     invert_pose,
     pixel_rays,
     retract_pose,
+    retract_poses,
     se3_exp,
     se3_log,
     skew,
@@ -95,3 +96,32 @@ def test_pixel_rays_against_the_pinhole_model():
     assert o.is_contiguous()
     o.sum().backward()
     torch.testing.assert_close(c2w.grad[:3, 3], torch.full((3,), 3.0, dtype=torch.float64))
+
+
+def test_retract_poses_equals_one_retract_pose_per_pose():
+    g = torch.Generator().manual_seed(2)
+    poses = [retract_pose(torch.eye(4), torch.randn(6, generator=g)) for _ in range(5)]
+    base = [torch.randn(6, generator=g) * 0.01 for _ in range(5)]
+    weights = torch.randn(5, 4, 4, generator=g)
+    results = []
+    for batched in (False, True):
+        xis = [b.clone().requires_grad_(True) for b in base]
+        twists = [None, *xis[1:3], None, xis[4]]  # poses 0 and 3 stay as they are
+        if batched:
+            out = retract_poses(poses, twists)
+        else:
+            out = [
+                p if x is None else retract_pose(p, x) for p, x in zip(poses, twists, strict=True)
+            ]
+        (torch.stack(out) * weights).sum().backward()
+        results.append((out, [x.grad for x in xis]))
+    (loop, loop_grads), (batch, batch_grads) = results
+    assert batch[0] is poses[0] and batch[3] is poses[3]
+    for a, b in zip(loop, batch, strict=True):
+        torch.testing.assert_close(b, a, rtol=0, atol=1e-6)
+    for i, (a, b) in enumerate(zip(loop_grads, batch_grads, strict=True)):
+        if i in (0, 3):
+            assert a is None and b is None
+        else:
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    assert retract_poses(poses[:2], [None, None]) == poses[:2]

@@ -15,11 +15,11 @@ import torch
 from neuv_slam.config import LossConfig, MapConfig, MappingConfig
 from neuv_slam.datasets.frame import Intrinsics
 from neuv_slam.field.vdf import VoxelField
-from neuv_slam.geometry import pixel_rays, retract_pose
+from neuv_slam.geometry import pixel_rays, retract_pose, retract_poses
 from neuv_slam.slam.neural_map import NeuralMap
-from neuv_slam.slam.rays import FrameData, RayBatch, draw_pixels, make_rays, pixel_pool
+from neuv_slam.slam.rays import FrameData, RayBatch, concat_rays, draw_pixels, make_rays, pixel_pool
 
-__all__ = ["Keyframe", "Mapper", "concat_rays", "field_optimizers", "refinement_lr_scale"]
+__all__ = ["Keyframe", "Mapper", "field_optimizers", "refinement_lr_scale"]
 
 log = logging.getLogger("neuv_slam")
 
@@ -119,12 +119,6 @@ def _load_paused(state: dict | None, device: torch.device, cfg: MappingConfig) -
     return {"iters": state["iters"], "done": state["done"], "xis": xis, "pose_opt": opt}
 
 
-def concat_rays(batches: list[RayBatch]) -> RayBatch:
-    return RayBatch(
-        *(torch.cat([getattr(b, f) for b in batches]) for f in RayBatch.__dataclass_fields__)
-    )
-
-
 class Mapper:
     """Owns the field optimiser and the keyframe set.
 
@@ -222,12 +216,11 @@ class Mapper:
         for _ in range(iters):
             t0 = time.perf_counter()
             u, v = draw_pixels(pool, width, self.cfg.rays - per * len(window), self.gen)
-            # Unrefined, the pose is c2w itself (retract_pose by a zero twist is exact).
-            batches = [make_rays(frame, u, v, retract_pose(c2w, xi_cur) if refine else c2w)]
-            for i in window:
-                kf = self.keyframes[i]
-                pose = retract_pose(kf.c2w, xis[i]) if (refine and i in xis) else kf.c2w
-                batches.append(kf.random_rays(per, pose, self.gen))
+            kfs = [self.keyframes[i] for i in window]
+            twists = [xi_cur, *(xis.get(i) for i in window)] if refine else [None] * (1 + len(kfs))
+            pose, *poses = retract_poses([c2w, *(kf.c2w for kf in kfs)], twists)
+            batches = [make_rays(frame, u, v, pose)]
+            batches += [kf.random_rays(per, p, self.gen) for kf, p in zip(kfs, poses, strict=True)]
             self._iterate(batches, pose_opt, t0)
 
         with torch.no_grad():
@@ -317,10 +310,13 @@ class Mapper:
                     return False
                 t0 = time.perf_counter()
                 _set_rates(opts, base_lr, refinement_lr_scale(it, iters))
-                batches = []
-                for i, kf in enumerate(self.keyframes):
-                    pose = retract_pose(kf.c2w, xis[i - 1]) if xis and i > 0 else kf.c2w
-                    batches.append(kf.random_rays(per, pose, self.gen))
+                kfs = self.keyframes
+                poses = retract_poses(
+                    [kf.c2w for kf in kfs], [None, *xis] if xis else [None] * len(kfs)
+                )
+                batches = [
+                    kf.random_rays(per, p, self.gen) for kf, p in zip(kfs, poses, strict=True)
+                ]
                 self._iterate(batches, pose_opt, t0)
         finally:  # an interrupted refinement must not leave decayed rates in the checkpoint
             _set_rates(opts, base_lr, 1.0)

@@ -14,6 +14,7 @@ from neuv_slam.map.allocation import edge_mask
 __all__ = [
     "FrameData",
     "RayBatch",
+    "concat_rays",
     "draw_pixels",
     "frame_to_device",
     "make_rays",
@@ -57,6 +58,13 @@ class RayBatch:
     t_gt: torch.Tensor
     z_per_t: torch.Tensor
     rgb_gt: torch.Tensor
+
+
+def concat_rays(batches: list[RayBatch]) -> RayBatch:
+    """One batch of the rays of all `batches`, in order."""
+    return RayBatch(
+        *(torch.cat([getattr(b, f) for b in batches]) for f in RayBatch.__dataclass_fields__)
+    )
 
 
 def frame_to_device(
