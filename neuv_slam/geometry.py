@@ -161,9 +161,10 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
 
 
 def retract_pose(c2w: torch.Tensor, xi: torch.Tensor, pivot_depth: float = 0.0) -> torch.Tensor:
-    """The pose c2w (..., 4, 4) moved by the twist xi (..., 6) in the camera's axes, rotating about the
-    point pivot_depth metres ahead on the optical axis: c2w @ P @ exp(xi) @ P^-1, P = translation
-    (0, 0, pivot_depth). pivot_depth = 0 is the plain camera-frame update c2w @ exp(xi).
+    """The pose c2w (..., 4, 4) moved by the twist xi (..., 6) in the camera's axes, rotating
+    about the point pivot_depth metres ahead on the optical axis: c2w @ P @ exp(xi) @ P^-1,
+    P = translation (0, 0, pivot_depth). pivot_depth = 0 is the plain camera-frame update
+    c2w @ exp(xi).
 
     Tracking and pose refinement optimise xi with Adam, whose steps are per coordinate, so the
     parametrisation decides how well rotation and translation are separated. A rotation about the

@@ -122,11 +122,7 @@ def draw_pixels(
 def sample_pixels(
     valid: torch.Tensor, n: int, border: int, generator: torch.Generator | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """n pixels drawn uniformly (with replacement) among valid pixels at least `border` px from the edge
-    (border capped at a quarter of the image's smaller side).
-
-    valid: (H, W) bool. Returns u (n,), v (n,) int64 column and row.
-    """
+    """draw_pixels from the pixel_pool of valid (H, W) bool and border: u (n,), v (n,) int64."""
     return draw_pixels(pixel_pool(valid, border), valid.shape[1], n, generator)
 
 
