@@ -42,6 +42,7 @@ __all__ = [
     "DatasetError",
     "RGBDDataset",
     "RawImages",
+    "block_centres",
     "check_rigid",
     "downscale_rgbd",
     "read_depth",
@@ -49,6 +50,13 @@ __all__ = [
     "read_rgb",
     "read_text",
 ]
+
+
+def block_centres(image: np.ndarray, factor: int) -> np.ndarray:
+    """The pixel nearest the centre of each factor x factor block of image (H, W, ...):
+    (H // factor, W // factor, ...), a last partial block dropped."""
+    h, w = image.shape[:2]
+    return image[factor // 2 :: factor, factor // 2 :: factor][: h // factor, : w // factor]
 
 
 def downscale_rgbd(
@@ -63,7 +71,7 @@ def downscale_rgbd(
     """
     h, w = depth.shape
     rgb = cv2.resize(rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-    return rgb, depth[factor // 2 :: factor, factor // 2 :: factor][: h // factor, : w // factor]
+    return rgb, block_centres(depth, factor)
 
 
 class RGBDDataset(abc.ABC):

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from neuv_slam.config import Config
-from neuv_slam.datasets.base import RGBDDataset
+from neuv_slam.datasets.base import RGBDDataset, block_centres
 from neuv_slam.mesh.extract import extract_mesh, save_mesh
 from neuv_slam.metrics.image import psnr
 from neuv_slam.metrics.timing import peak_rss_mb
@@ -92,8 +92,7 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
         factor = k.shrink_factor(320)
         ks = k.downscaled(factor)
         rgb, depth = system_nmap.render_image(torch.as_tensor(traj.c2w[p]), ks)
-        ref_rgb = frame.rgb[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]
-        ref_d = frame.depth[factor // 2 :: factor, factor // 2 :: factor][: ks.height, : ks.width]
+        ref_rgb, ref_d = block_centres(frame.rgb, factor), block_centres(frame.depth, factor)
         save_render_plot(
             out_dir / PLOTS / f"render_{frame.index:06d}.png",
             rgb.cpu().numpy(),

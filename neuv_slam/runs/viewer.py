@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from neuv_slam.config import Config
+from neuv_slam.datasets.base import block_centres
 from neuv_slam.datasets.frame import Frame, Intrinsics
 from neuv_slam.slam.system import SlamSystem
 
@@ -82,12 +83,12 @@ class RerunViewer(NoViewer):
             self._log_camera(k)
         c2w = system.traj.c2w[-1]
         rec.log("world/camera", rr.Transform3D(translation=c2w[:3, 3], mat3x3=c2w[:3, :3]))
-        rgb = frame.rgb[f // 2 :: f, f // 2 :: f][: k.height, : k.width]
+        rgb = block_centres(frame.rgb, f)
         rgb8 = (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
         rec.log("world/camera/image/rgb", rr.Image(rgb8))
         rec.log(
             "world/camera/image/depth",
-            rr.DepthImage(frame.depth[f // 2 :: f, f // 2 :: f][: k.height, : k.width], meter=1.0),
+            rr.DepthImage(block_centres(frame.depth, f), meter=1.0),
         )
         self._log_trajectories(system)
         if not np.isnan(system.tracking_loss):

@@ -213,11 +213,11 @@ class Mapper:
         n_frames = 1 + len(window)
         per = max(1, self.cfg.rays // n_frames)
         pool, width = pixel_pool(frame.valid, 0), frame.valid.shape[1]
+        kfs = [self.keyframes[i] for i in window]
+        twists = [xi_cur, *(xis.get(i) for i in window)] if refine else [None] * (1 + len(kfs))
         for _ in range(iters):
             t0 = time.perf_counter()
             u, v = draw_pixels(pool, width, self.cfg.rays - per * len(window), self.gen)
-            kfs = [self.keyframes[i] for i in window]
-            twists = [xi_cur, *(xis.get(i) for i in window)] if refine else [None] * (1 + len(kfs))
             pose, *poses = retract_poses([c2w, *(kf.c2w for kf in kfs)], twists)
             batches = [make_rays(frame, u, v, pose)]
             batches += [kf.random_rays(per, p, self.gen) for kf, p in zip(kfs, poses, strict=True)]
@@ -301,6 +301,8 @@ class Mapper:
             return True
         xis, pose_opt, start = self._refinement(iters)
         per = max(1, self.cfg.rays // len(self.keyframes))
+        kfs = self.keyframes
+        twists = [None, *xis] if xis else [None] * len(kfs)
         opts = [*self.optimizers, *([pose_opt] if pose_opt is not None else [])]
         base_lr = [[g["lr"] for g in opt.param_groups] for opt in opts]
         try:
@@ -310,10 +312,7 @@ class Mapper:
                     return False
                 t0 = time.perf_counter()
                 _set_rates(opts, base_lr, refinement_lr_scale(it, iters))
-                kfs = self.keyframes
-                poses = retract_poses(
-                    [kf.c2w for kf in kfs], [None, *xis] if xis else [None] * len(kfs)
-                )
+                poses = retract_poses([kf.c2w for kf in kfs], twists)
                 batches = [
                     kf.random_rays(per, p, self.gen) for kf, p in zip(kfs, poses, strict=True)
                 ]
