@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from neuv_slam.map import HashMV
+from neuv_slam.render.intervals import ray_intervals
 from neuv_slam.render.raycast import lattice_segments
 from neuv_slam.render.sampling import (
-    ray_intervals,
     relocate_samples,
     sample_points,
     sample_rays,

@@ -1,5 +1,6 @@
 """Ray-voxel sampling, SDF volume rendering and the rendering losses (docs/conventions.md, section 4)."""
 
+from neuv_slam.render.intervals import RayIntervals, ray_intervals
 from neuv_slam.render.losses import (
     LossWeights,
     color_l1,
@@ -10,7 +11,7 @@ from neuv_slam.render.losses import (
     total_loss,
 )
 from neuv_slam.render.raycast import LatticeSegments, lattice_segments, pack_valid, split_segments
-from neuv_slam.render.sampling import RayIntervals, RaySamples, ray_intervals, sample_rays
+from neuv_slam.render.sampling import RaySamples, sample_rays
 from neuv_slam.render.volume import (
     RenderOut,
     first_crossing,

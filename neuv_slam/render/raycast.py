@@ -26,7 +26,9 @@ __all__ = [
     "LatticeSegments",
     "check_rays",
     "clip_to_box",
+    "lattice_bounds",
     "lattice_segments",
+    "midpoint_keys",
     "pack_valid",
     "split_segments",
 ]
@@ -100,9 +102,11 @@ def clip_to_box(
         return torch.where(miss, near, new_near), torch.where(miss, near, new_far)
 
 
-def _midpoint_keys(
+def midpoint_keys(
     rays_o: torch.Tensor, rays_d: torch.Tensor, t_in: torch.Tensor, t_out: torch.Tensor, cell: float
 ) -> torch.Tensor:
+    """Cell keys (R, K, 3) int64, floor(p / cell), of the midpoints of segments t_in, t_out (R, K)
+    metres of rays rays_o, rays_d (R, 3) world metres and unit directions."""
     mid = rays_o[:, None, :] + (0.5 * (t_in + t_out))[..., None] * rays_d[:, None, :]
     return torch.floor(mid / cell).to(torch.int64)
 
@@ -121,6 +125,22 @@ def lattice_segments(
     Returns LatticeSegments of width K = 1 + the largest number of plane crossings of any ray.
     Not differentiable (the traversal is discrete); runs under no_grad on detached inputs.
     """
+    t_in, t_out, valid = lattice_bounds(rays_o, rays_d, near, far, cell)
+    with torch.no_grad():
+        o, d = rays_o.detach(), rays_d.detach()
+        keys = midpoint_keys(o, d, t_in, t_out, cell) * valid[..., None]
+    return LatticeSegments(t_in, t_out, keys, valid)
+
+
+def lattice_bounds(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    cell: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``lattice_segments`` without the keys: (t_in, t_out, valid) (R, K), for callers that key
+    only the segments they keep (``midpoint_keys``)."""
     check_rays(rays_o, rays_d, near, far)
     if not cell > 0:
         raise ValueError(f"lattice_segments: cell must be > 0 metres, got {cell}")
@@ -148,8 +168,7 @@ def lattice_segments(
         valid = torch.isfinite(t_out) & (t_out > t_in)
         t_in = torch.where(valid, t_in, torch.zeros_like(t_in))
         t_out = torch.where(valid, t_out, torch.zeros_like(t_out))
-        keys = _midpoint_keys(o, d, t_in, t_out, cell) * valid[..., None]
-    return LatticeSegments(t_in, t_out, keys, valid)
+    return t_in, t_out, valid
 
 
 def pack_valid(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
