@@ -34,8 +34,8 @@ def _corner_products(pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Te
     (x0, x1), (y0, y1), (z0, z1) = pairs
     out = x0.new_empty(x0.shape[0], 8)
     for i, p in enumerate((x0 * y0, x0 * y1, x1 * y0, x1 * y1)):
-        out[:, 2 * i] = p * z0
-        out[:, 2 * i + 1] = p * z1
+        torch.mul(p, z0, out=out[:, 2 * i])  # into the column: one pass, not a product and a copy
+        torch.mul(p, z1, out=out[:, 2 * i + 1])
     return out
 
 
@@ -55,12 +55,22 @@ def trilinear_weights(uvw: torch.Tensor) -> torch.Tensor:
 
 
 def _weight_derivatives(uvw: torch.Tensor) -> list[torch.Tensor]:
-    """d trilinear_weights / d uvw[:, a] for a = 0, 1, 2: three (N, 8) tensors (the weights with
-    axis a's pair (1 - u, u) replaced by its derivative (-1, 1))."""
-    pairs = _axis_pairs(uvw)
-    one = torch.ones_like(uvw[:, 0])
-    slope = (-one, one)
-    return [_corner_products([slope if b == a else pairs[b] for b in range(3)]) for a in range(3)]
+    """d trilinear_weights / d uvw[:, a] for a = 0, 1, 2: three (N, 8) tensors. For axis a the
+    corner weight's factor (1 - u_a, u_a) becomes (-1, 1): the product of the two other axes'
+    factors, negated on the corners at offset 0 on axis a. Written as those 4 products and one
+    negation, which equal the 8 products with -1 and 1 bit for bit at a third of the cost."""
+    (x0, x1), (y0, y1), (z0, z1) = _axis_pairs(uvw)
+    n = uvw.shape[0]
+    out = []
+    for a, (p, q) in enumerate((((y0, y1), (z0, z1)), ((x0, x1), (z0, z1)), ((x0, x1), (y0, y1)))):
+        w = uvw.new_empty(n, 2, 2, 2)  # [:, ox, oy, oz], the corner order c = 4*ox + 2*oy + oz
+        up = w.select(a + 1, 1)  # (N, 2, 2): the corners at offset 1 on axis a
+        for i, pi in enumerate(p):
+            for j, qj in enumerate(q):
+                torch.mul(pi, qj, out=up[:, i, j])
+        torch.neg(up, out=w.select(a + 1, 0))
+        out.append(w.view(n, 8))
+    return out
 
 
 def interpolate_corners(corners: torch.Tensor, uvw: torch.Tensor) -> torch.Tensor:
