@@ -31,6 +31,7 @@ __all__ = [
     "ray_intervals",
     "row_columns",
     "run_ends",
+    "to_rows",
 ]
 
 
@@ -169,6 +170,15 @@ def row_columns(ray: torch.Tensor, n_rays: int) -> tuple[torch.Tensor, int]:
     return torch.arange(ray.numel(), device=ray.device) - start.index_select(0, ray), width
 
 
+def to_rows(
+    x: torch.Tensor, flat: torch.Tensor, shape: tuple[int, int], fill: float
+) -> torch.Tensor:
+    """A flat list x (N,) laid out in rows: a tensor of ``shape`` (R, W) holding x[i] at flat
+    position flat[i] (row * W + column) and ``fill`` elsewhere."""
+    out = torch.full((shape[0] * shape[1],), fill, dtype=x.dtype, device=x.device)
+    return out.index_copy_(0, flat, x).view(shape)
+
+
 def ray_intervals(
     hmv: VoxelLookup,
     rays_o: torch.Tensor,
@@ -186,21 +196,11 @@ def ray_intervals(
     iv = flat_intervals(hmv, rays_o, rays_d, near, far)
     r = rays_o.shape[0]
     col, width = row_columns(iv.ray, r)
-    flat = iv.ray * width + col
-    valid = torch.zeros(r * width, dtype=torch.bool, device=col.device)
-    valid[flat] = True
-
-    def pad(x: torch.Tensor, fill: float) -> torch.Tensor:
-        return (
-            torch.full((r * width,), fill, dtype=x.dtype, device=x.device)
-            .index_copy_(0, flat, x)
-            .view(r, width)
-        )
-
+    flat, shape = iv.ray * width + col, (r, width)
     return RayIntervals(
-        pad(iv.t_in, 0.0),
-        pad(iv.t_out, 0.0),
-        pad(iv.level, -1),
-        pad(iv.vid, -1),
-        valid.view(r, width),
+        to_rows(iv.t_in, flat, shape, 0.0),
+        to_rows(iv.t_out, flat, shape, 0.0),
+        to_rows(iv.level, flat, shape, -1),
+        to_rows(iv.vid, flat, shape, -1),
+        to_rows(torch.ones_like(iv.ray, dtype=torch.bool), flat, shape, False),
     )

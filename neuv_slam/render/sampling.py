@@ -27,6 +27,7 @@ from neuv_slam.render.intervals import (
     flat_intervals,
     row_columns,
     run_ends,
+    to_rows,
 )
 from neuv_slam.render.raycast import pack_valid
 
@@ -73,7 +74,8 @@ def _runs(iv: FlatIntervals) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     run = torch.zeros_like(iv.ray)
     run[first[1:]] = 1
     run = torch.cumsum(run, dim=0)
-    return run, iv.t_in.index_select(0, first)[run], iv.t_out.index_select(0, last)[run]
+    lo = iv.t_in.index_select(0, first).index_select(0, run)
+    return run, lo, iv.t_out.index_select(0, last).index_select(0, run)
 
 
 class _Samples(NamedTuple):
@@ -151,25 +153,15 @@ def _padded(s: _Samples, delta: torch.Tensor, n_rays: int) -> RaySamples:
     kept = torch.nonzero(n).squeeze(1)
     row = (torch.cumsum((n > 0).to(torch.int64), 0) - 1).index_select(0, s.row)
     col, width = row_columns(row, kept.numel())
-    flat = row * width + col
-    size = kept.numel() * width
-    valid = torch.zeros(size, dtype=torch.bool, device=row.device)
-    valid[flat] = True
+    flat, shape = row * width + col, (kept.numel(), width)
     last = s.t.index_select(0, torch.cumsum(n.index_select(0, kept), 0) - 1)
-    t = last.repeat_interleave(width).index_copy_(0, flat, s.t)
-
-    shape = (kept.numel(), width)
-
-    def pad(x: torch.Tensor, fill: float) -> torch.Tensor:
-        return x.new_full((size,), fill).index_copy_(0, flat, x).view(shape)
-
     return RaySamples(
-        t.view(shape),
-        valid.view(shape),
-        pad(s.level, -1),
-        pad(s.vid, -1),
+        last.repeat_interleave(width).index_copy_(0, flat, s.t).view(shape),
+        to_rows(torch.ones_like(row, dtype=torch.bool), flat, shape, False),
+        to_rows(s.level, flat, shape, -1),
+        to_rows(s.vid, flat, shape, -1),
         kept,
-        pad(delta, 0.0),
+        to_rows(delta, flat, shape, 0.0),
     )
 
 
