@@ -21,7 +21,7 @@ def test_row_columns_and_to_rows_match_a_loop():
     n_rays = 6
     ray = torch.sort(torch.randint(0, n_rays, (25,), generator=g)).values
     ray = ray[ray != 2]  # a ray without entries
-    col, width = row_columns(ray, n_rays)
+    col, width = row_columns(ray, torch.bincount(ray, minlength=n_rays))
     counts = [int((ray == r).sum()) for r in range(n_rays)]
     assert width == max(counts)
     seen = [0] * n_rays
@@ -33,5 +33,6 @@ def test_row_columns_and_to_rows_match_a_loop():
     for r in range(n_rays):
         mine = x[ray == r].tolist()
         assert rows[r].tolist() == mine + [-1.0] * (width - len(mine))
-    empty_col, empty_width = row_columns(torch.zeros(0, dtype=torch.int64), 0)
+    empty = torch.zeros(0, dtype=torch.int64)
+    empty_col, empty_width = row_columns(empty, empty)
     assert empty_col.numel() == 0 and empty_width == 0

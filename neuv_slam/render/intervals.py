@@ -161,11 +161,10 @@ def flat_intervals(
         )
 
 
-def row_columns(ray: torch.Tensor, n_rays: int) -> tuple[torch.Tensor, int]:
+def row_columns(ray: torch.Tensor, per_row: torch.Tensor) -> tuple[torch.Tensor, int]:
     """Column of each entry of a flat list (ray (M,) int64, ascending) in its ray's row, and the
-    largest row length."""
-    per_row = torch.bincount(ray, minlength=n_rays)
-    width = int(per_row.max()) if n_rays else 0
+    largest row length; per_row: (R,) int64 entries per ray, ``torch.bincount(ray, minlength=R)``."""
+    width = int(per_row.max()) if per_row.numel() else 0
     start = torch.cumsum(per_row, 0) - per_row
     return torch.arange(ray.numel(), device=ray.device) - start.index_select(0, ray), width
 
@@ -195,7 +194,7 @@ def ray_intervals(
     """
     iv = flat_intervals(hmv, rays_o, rays_d, near, far)
     r = rays_o.shape[0]
-    col, width = row_columns(iv.ray, r)
+    col, width = row_columns(iv.ray, torch.bincount(iv.ray, minlength=r))
     flat, shape = iv.ray * width + col, (r, width)
     return RayIntervals(
         to_rows(iv.t_in, flat, shape, 0.0),

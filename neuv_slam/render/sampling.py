@@ -120,10 +120,10 @@ def _grid_samples(iv: FlatIntervals, steps: torch.Tensor, u: torch.Tensor) -> _S
     return _Samples(ints[:, 4], t, ints[:, 1], ints[:, 2], ints[:, 3], reals[:, 4], reals[:, 5])
 
 
-def _thin(row: torch.Tensor, n_rays: int, max_samples: int) -> torch.Tensor | None:
+def _thin(row: torch.Tensor, n: torch.Tensor, max_samples: int) -> torch.Tensor | None:
     """Samples kept (N,) bool when every ray holds at most max_samples of them, spread evenly by
-    index: the ((2 i + 1) n // (2 max_samples))-th of a ray's n; None when no ray holds more."""
-    n = torch.bincount(row, minlength=n_rays)
+    index: the ((2 i + 1) n // (2 max_samples))-th of a ray's n (n: (R,) int64 samples per ray);
+    None when no ray holds more."""
     if not n.numel() or int(n.max()) <= max_samples:
         return None
     crowded = torch.nonzero(n > max_samples).squeeze(1)
@@ -147,14 +147,15 @@ def _cell_lengths(s: _Samples) -> torch.Tensor:
     return right - left
 
 
-def _padded(s: _Samples, delta: torch.Tensor, n_rays: int) -> RaySamples:
-    """The padded layout (docs/conventions.md, section 4) of flat samples and their cells delta (N,)."""
-    n = torch.bincount(s.row, minlength=n_rays)
+def _padded(s: _Samples, delta: torch.Tensor, n: torch.Tensor) -> RaySamples:
+    """The padded layout (docs/conventions.md, section 4) of flat samples, their cells delta (N,)
+    and their count per ray n (R,) int64."""
     kept = torch.nonzero(n).squeeze(1)
+    count = n.index_select(0, kept)
     row = (torch.cumsum((n > 0).to(torch.int64), 0) - 1).index_select(0, s.row)
-    col, width = row_columns(row, kept.numel())
+    col, width = row_columns(row, count)
     flat, shape = row * width + col, (kept.numel(), width)
-    last = s.t.index_select(0, torch.cumsum(n.index_select(0, kept), 0) - 1)
+    last = s.t.index_select(0, torch.cumsum(count, 0) - 1)
     return RaySamples(
         last.repeat_interleave(width).index_copy_(0, flat, s.t).view(shape),
         to_rows(torch.ones_like(row, dtype=torch.bool), flat, shape, False),
@@ -199,11 +200,13 @@ def sample_rays(
             u = torch.rand(r, generator=jitter, device=jitter.device, dtype=dtype).to(device)
         edges = torch.tensor([hmv.voxel_size, hmv.voxel_size / 2], dtype=dtype, device=device)
         s = _grid_samples(iv, step_size * edges, u)
-        keep = _thin(s.row, r, max_samples)
+        n = torch.bincount(s.row, minlength=r)
+        keep = _thin(s.row, n, max_samples)
         if keep is not None:
             kept = torch.nonzero(keep).squeeze(1)
             s = _Samples(*(x.index_select(0, kept) for x in s))
-        return _padded(s, _cell_lengths(s), r)
+            n = n.clamp_max(max_samples)  # a thinned ray keeps exactly max_samples
+        return _padded(s, _cell_lengths(s), n)
 
 
 def sample_points(samples: RaySamples, rays_o: torch.Tensor, rays_d: torch.Tensor) -> torch.Tensor:

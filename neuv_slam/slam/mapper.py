@@ -151,10 +151,11 @@ class Mapper:
         self._paused: dict | None = None  # a refinement stopped midway (refine_keyframes)
         self._changed: list[torch.Tensor | None] | None = None  # record_changes
 
-    def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor) -> Keyframe:
+    def _new_keyframe(self, frame: FrameData, c2w: torch.Tensor, pool: torch.Tensor) -> Keyframe:
+        """The frame as a keyframe at pose c2w (4, 4), its pixels drawn from its pixel_pool."""
         h, w = frame.depth.shape
         n = max(1, int(self.cfg.keyframe_pixel_fraction * h * w))
-        u, v = draw_pixels(pixel_pool(frame.valid, 0), w, n, self.gen)
+        u, v = draw_pixels(pool, w, n, self.gen)
         return Keyframe(
             frame.index,
             c2w.detach().clone(),
@@ -230,7 +231,7 @@ class Mapper:
             c2w = retract_pose(c2w, xi_cur.detach())
         self.frames_since_kf += 1
         if first or self._is_keyframe(coverage):
-            self.keyframes.append(self._new_keyframe(frame, c2w))
+            self.keyframes.append(self._new_keyframe(frame, c2w, pool))
             self.frames_since_kf = 0
         return c2w
 
