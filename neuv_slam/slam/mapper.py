@@ -18,6 +18,7 @@ from neuv_slam.field.vdf import VoxelField
 from neuv_slam.geometry import pixel_rays, retract_pose, retract_poses
 from neuv_slam.slam.neural_map import NeuralMap
 from neuv_slam.slam.rays import FrameData, RayBatch, concat_rays, draw_pixels, make_rays, pixel_pool
+from neuv_slam.slam.row_adam import RowSparseAdam
 
 __all__ = ["Keyframe", "Mapper", "field_optimizers", "refinement_lr_scale"]
 
@@ -70,14 +71,14 @@ class Keyframe:
 def field_optimizers(field: VoxelField, cfg: MappingConfig) -> list[torch.optim.Optimizer]:
     """The mapper's optimisers of a field; the first holds ``sdf_raw`` and ``feat`` (it follows their
     growth). With sparse vertex gradients (``mapping.vertex_optimizer: sparse_adam``) the vertices get
-    SparseAdam and the decoder its own dense Adam."""
+    SparseAdam (slam.row_adam) and the decoder its own dense Adam."""
     vertices = [
         {"params": [field.sdf_raw], "lr": cfg.lr_field},
         {"params": [field.feat], "lr": cfg.lr_feature},
     ]
     decoder = {"params": list(field.decoder.parameters()), "lr": cfg.lr_decoder}
     if field.sparse_grad:
-        return [torch.optim.SparseAdam(vertices), torch.optim.Adam([decoder])]
+        return [RowSparseAdam(vertices), torch.optim.Adam([decoder])]
     return [torch.optim.Adam([*vertices, decoder])]
 
 

@@ -87,6 +87,18 @@ SDF_HUBER_M = 0.01
 SDF_MIN_HITS = 0.98
 
 
+def _pose_gradients(
+    loss: torch.Tensor, rays: RayBatch, rr: RayRender, c2w: torch.Tensor, pivot: float
+) -> torch.Tensor:
+    """d loss / d xi of each ray that hit the map, (R', 6), for the update
+    retract_pose(c2w, xi, pivot): autograd to the rays' origins and directions, then
+    slam.gauss_newton.ray_pose_gradients."""
+    grad_o, grad_d = torch.autograd.grad(loss, [rays.rays_o, rays.rays_d])
+    k = rr.kept
+    dirs_cam = rays.rays_d.detach()[k] @ c2w[:3, :3]
+    return ray_pose_gradients(grad_o[k], grad_d[k], dirs_cam, pose_generators(c2w, pivot))
+
+
 def _reusable(
     drawn: tuple[RaySamples, torch.Tensor] | None, c2w: torch.Tensor, pivot: float, limit: float
 ) -> RaySamples | None:
@@ -273,6 +285,9 @@ class Tracker:
             if rr.kept.numel() == 0:  # e.g. a covered lens: nothing to track against
                 return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
             best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays)
+            if it == cfg.iters:  # no pose left to try: the step's gradient would go unused
+                iter_ms.append((time.perf_counter() - t0) * 1000)
+                break
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -310,7 +325,11 @@ class Tracker:
             rays.rays_d = rays.rays_d.detach().requires_grad_(True)
             moved = _reusable(drawn, c2w, pivot, cfg.resample_m)
             loss, parts, rr = nmap.ray_loss(
-                rays, self.loss_cfg, outlier_factor=cfg.outlier_factor, per_ray=True, moved=moved
+                rays,
+                self.loss_cfg,
+                outlier_factor=cfg.outlier_factor,
+                per_ray=it < cfg.iters,  # the step needs it, and no step follows the last
+                moved=moved,
             )
             if it == 1 and _first_rejected(accept, loss, rr):
                 return None
@@ -318,17 +337,15 @@ class Tracker:
                 drawn = (rr.samples, c2w)
             if rr.kept.numel() == 0:
                 return TrackResult(c2w0, float("inf"), it, iter_ms, "no ray hits the map")
-            if best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays):
-                grad_o, grad_d = torch.autograd.grad(loss, [rays.rays_o, rays.rays_d])
-                k = rr.kept
-                dirs_cam = rays.rays_d.detach()[k] @ c2w[:3, :3]
-                grads = ray_pose_gradients(
-                    grad_o[k], grad_d[k], dirs_cam, pose_generators(c2w, pivot)
-                )
-                step = (grads, parts["per_ray"])
-                damping = max(damping / 3.0, 1e-7) if it > 1 else damping
-            elif step is None:  # a non-finite loss at the start: nothing to step from
+            kept = best.offer(float(loss.detach()), c2w, rays, parts, rr, cfg.rays)
+            if not kept and step is None:  # a non-finite loss at the start: nothing to step from
                 break
+            if it == cfg.iters:  # no pose left to try: the step's gradient would go unused
+                iter_ms.append((time.perf_counter() - t0) * 1000)
+                break
+            if kept:
+                step = (_pose_gradients(loss, rays, rr, c2w, pivot), parts["per_ray"])
+                damping = max(damping / 3.0, 1e-7) if it > 1 else damping
             else:
                 damping *= 4.0
             delta = lm_step(*step, damping)
