@@ -11,7 +11,9 @@ data:
   downscale: 1
   max_depth: 0.0
   crop_edge: 0
-  prefetch: 0
+  # Frames decoded in a background thread while the last one is processed (never for a live
+  # camera): the same frames, 2-6 % more FPS on TUM fast (docs/results.md, "2026-12-18 (fourth session)").
+  prefetch: 2
 
 map:
   voxel_size: 0.2        # sparse voxels 0.2 m, dense voxels 0.1 m

@@ -73,7 +73,7 @@ class DataConfig:
     max_time_diff: float = 0.02  # TUM / ROS bag rgb/depth/GT association tolerance, seconds
     undistort: bool = False  # undistort rgb and depth with the lens distortion before use
     distortion: list[float] | None = None  # OpenCV coefficients k1 k2 p1 p2 [k3] (None = dataset's)
-    prefetch: int = 0  # frames loaded ahead in a background thread (0 = off)
+    prefetch: int = 2  # frames loaded ahead in a background thread (0 = off; live sources: off)
     synthetic: SyntheticConfig = dataclasses.field(
         default_factory=SyntheticConfig
     )  # built-in scene options

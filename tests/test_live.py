@@ -140,3 +140,27 @@ def test_ctrl_c_ends_a_live_run_complete_with_the_dropped_frames_counted(
     assert live["received"] <= live["taken"] + live["dropped"] + 1
     assert json.loads((tmp_path / "metrics.json").read_text())["live"] == live
     assert (tmp_path / "mesh.ply").stat().st_size > 0
+
+
+def test_a_live_source_is_not_read_ahead(camera, monkeypatch):
+    """data.prefetch does not apply to a live camera: a frame read ahead would be processed late."""
+    read = RealSenseDataset._read_images
+    calls = []
+
+    def counted(self, raw_i):
+        calls.append(raw_i)
+        return read(self, raw_i)
+
+    monkeypatch.setattr(RealSenseDataset, "_read_images", counted)
+    cfg = sf.slam_config(
+        camera, "data.dataset=realsense", "data.root=live", "data.max_frames=10", "data.prefetch=2"
+    )
+    ds = make_dataset(cfg.data)
+    frames = ds.frames(cfg.data.prefetch)
+    try:
+        next(frames)
+        time.sleep(0.3)  # a prefetching thread would have read two more frames by now
+        assert len(calls) == 1
+    finally:
+        frames.close()
+        ds.close()

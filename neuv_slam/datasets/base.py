@@ -229,11 +229,13 @@ class RGBDDataset(abc.ABC):
 
     def frames(self, prefetch: int = 0, start: int = 0) -> Iterator[Frame]:
         """Frames in order from index `start`; with prefetch > 0 a background thread keeps up to
-        that many loaded ahead (data.prefetch: the runners read their frames through it).
+        that many loaded ahead (data.prefetch: the runners read their frames through it). A live
+        source is never read ahead: its own reader keeps the newest frame only, and frames queued
+        ahead would be processed late.
 
         A loading error in the thread is re-raised here, at the frame it happened.
         """
-        if prefetch <= 0:
+        if prefetch <= 0 or self.live:
             for i in range(start, len(self)):
                 yield self[i]
             return

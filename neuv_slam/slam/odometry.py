@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from neuv_slam.datasets.frame import Intrinsics
-from neuv_slam.geometry import backproject_depth, se3_exp
+from neuv_slam.geometry import backproject_depth, backproject_pixels, se3_exp
 
 __all__ = ["downsample_depth", "frame_to_frame", "icp_step", "vertex_normal_maps"]
 
@@ -145,8 +145,10 @@ def frame_to_frame(
         kl = k.downscaled(2**lv) if lv > 0 else k
         dst = vertex_normal_maps(dst_pyr[lv], kl)
         src_d = src_pyr[lv]
-        src = backproject_depth(src_d, kl.fx, kl.fy, kl.cx, kl.cy)[src_d > 0]
-        src = src[:: max(1, -(-src.shape[0] // _MAX_POINTS))]
+        v, u = torch.nonzero(src_d > 0, as_tuple=True)
+        step = max(1, -(-v.numel() // _MAX_POINTS))
+        v, u = v[::step], u[::step]  # only the points used are back-projected
+        src = backproject_pixels(u, v, src_d[v, u], kl.fx, kl.fy, kl.cx, kl.cy)
         for _ in range(_ITERS[i]):
             delta, n = icp_step(src, dst, kl, T, _MAX_DIST[i])
             T = se3_exp(delta) @ T
