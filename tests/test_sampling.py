@@ -1,6 +1,7 @@
 """Ray-voxel sampling against brute-force references (fine march and per-ray grids with a per-point
 ``locate``) on random two-level maps, plus a hand-computed map."""
 
+import dataclasses
 import math
 
 import pytest
@@ -10,6 +11,7 @@ from neuv_slam.map import HashMV
 from neuv_slam.render.intervals import ray_intervals
 from neuv_slam.render.raycast import lattice_segments
 from neuv_slam.render.sampling import (
+    packed_samples,
     relocate_samples,
     sample_points,
     sample_rays,
@@ -194,6 +196,23 @@ def test_cap_thins_evenly_and_cells_tile_the_runs():
             assert torch.allclose(got.delta[row][v], cells, rtol=0, atol=1e-12)
             assert float(got.delta[row].sum()) == pytest.approx(covered, abs=1e-12)
     assert thinned > 5
+
+
+@pytest.mark.parametrize("cap", [7, 10_000])
+def test_packed_samples_are_the_valid_entries_in_order(cap):
+    """RaySamples.packed, the flat lists sample_rays hands to rendering, equals the valid entries
+    of the padded fields listed row by row (what packed_samples gathers without it)."""
+    m = _random_map(2)
+    o, d, near, far = _rays(40, seed=3)
+    s = sample_rays(m, o, d, near, far, max_samples=cap, jitter=torch.Generator().manual_seed(1))
+    assert s.packed is not None
+    rows = torch.arange(s.t.shape[0])[:, None].expand_as(s.valid)
+    fields = (rows, s.t, s.delta, s.level, s.voxel_id)
+    for got, padded in zip(s.packed, fields, strict=True):
+        assert torch.equal(got, padded[s.valid])
+    gathered = packed_samples(dataclasses.replace(s, packed=None))
+    for got, expect in zip(gathered, s.packed, strict=True):
+        assert torch.equal(got, expect)
 
 
 def test_jitter_is_deterministic_and_stays_inside_voxels():

@@ -9,12 +9,10 @@ import torch
 
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.map import HashMV
-from neuv_slam.render.sampling import sample_points, sample_rays
+from neuv_slam.render.sampling import gather_packed, packed_index, sample_points, sample_rays
 from neuv_slam.render.volume import (
     first_crossing,
     first_crossing_packed,
-    gather_packed,
-    packed_index,
     render_packed,
     render_rays,
     render_samples,
@@ -286,9 +284,10 @@ def test_plane_depth_through_the_voxel_field(plane_maps, deg):
     o, d, near, far = _plane_rays(basis, deg, 64, seed=deg + 2)
     o, d = o.float().requires_grad_(True), d.float()
     s = sample_rays(m, o.detach(), d, near.float(), far.float())
-    out, sdf, at = render_samples(m, field, s, o, d, 0.02)
+    out, sdf, packed = render_samples(m, field, s, o, d, 0.02)
     assert sdf.dtype == torch.float32 and sdf.shape == (int(s.valid.sum()),)
-    assert torch.equal(s.valid.nonzero(), torch.stack(at, dim=1))
+    assert torch.equal(s.valid.nonzero()[:, 0], packed.ray)
+    assert torch.equal(s.t[s.valid], packed.t)
     assert float((out.depth.detach() - DIST).abs().max()) < 5e-3
     out.depth.sum().backward()
     assert field.sdf_raw.grad is not None and bool(torch.isfinite(field.sdf_raw.grad).all())
@@ -307,7 +306,7 @@ def test_render_samples_equals_the_field_queried_everywhere(plane_maps, band):
     o, d, near, far = _plane_rays(basis, 30, 64, seed=7)
     o, d = o.float(), d.float()
     s = sample_rays(m, o, d, near.float(), far.float())
-    out, sdf, at = render_samples(m, field, s, o, d, 0.02, band)
+    out, sdf, _ = render_samples(m, field, s, o, d, 0.02, band)
 
     v = s.valid
     points = o[s.ray_index][:, None] + s.t[..., None] * d[s.ray_index][:, None]
@@ -316,7 +315,7 @@ def test_render_samples_equals_the_field_queried_everywhere(plane_maps, band):
     ref_sdf = torch.zeros_like(s.t).index_put((v,), field.query_sdf(vid, uvw))
     ref_rgb = torch.zeros(*s.t.shape, 3).index_put((v,), field.query_color(vid, uvw))
     ref = render_rays(ref_sdf, ref_rgb, s.t, v, 0.02, s.delta, surface_band=band)
-    torch.testing.assert_close(torch.zeros_like(s.t).index_put(at, sdf), ref_sdf)
+    torch.testing.assert_close(torch.zeros_like(s.t).index_put((v,), sdf), ref_sdf)
     torch.testing.assert_close(out.depth, ref.depth)
     torch.testing.assert_close(out.color, ref.color)
     assert torch.equal(out.ok, ref.ok)

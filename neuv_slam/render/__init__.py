@@ -11,13 +11,18 @@ from neuv_slam.render.losses import (
     total_loss,
 )
 from neuv_slam.render.raycast import LatticeSegments, lattice_segments, pack_valid, split_segments
-from neuv_slam.render.sampling import RaySamples, sample_rays
+from neuv_slam.render.sampling import (
+    PackedSamples,
+    RaySamples,
+    gather_packed,
+    packed_index,
+    packed_samples,
+    sample_rays,
+)
 from neuv_slam.render.volume import (
     RenderOut,
     first_crossing,
     first_crossing_packed,
-    gather_packed,
-    packed_index,
     render_packed,
     render_rays,
     render_samples,
@@ -27,6 +32,7 @@ from neuv_slam.render.volume import (
 __all__ = [
     "LatticeSegments",
     "LossWeights",
+    "PackedSamples",
     "RayIntervals",
     "RaySamples",
     "RenderOut",
@@ -40,6 +46,7 @@ __all__ = [
     "lattice_segments",
     "pack_valid",
     "packed_index",
+    "packed_samples",
     "ray_intervals",
     "render_packed",
     "render_rays",

@@ -6,7 +6,8 @@ cm sparse, 1 cm dense by default) and one offset ``u`` per ray (0.5, or uniform 
 a grid depth is a sample when it falls inside an interval of that level. So inside a dense voxel only the
 dense grid is used, a sparse voxel is sampled at the sparse step where no dense voxel covers it, and
 intervals of one level that touch keep an even spacing. Samples come out sorted by depth without a sort
-(intervals are ordered and disjoint). Like the intervals they are one flat list until the result is padded.
+(intervals are ordered and disjoint). Like the intervals they are one flat list until the result is padded,
+which keeps the flat lists for rendering (``RaySamples.packed``).
 
 Cap (``max_samples``): a ray with more samples keeps ``max_samples`` of them spread evenly by index (the
 ``(2 i + 1) n / (2 S)``-th). Keeping the nearest instead would cut the far end of rays that cross many voxels
@@ -32,11 +33,27 @@ from neuv_slam.render.intervals import (
 from neuv_slam.render.raycast import pack_valid
 
 __all__ = [
+    "PackedSamples",
     "RaySamples",
+    "gather_packed",
+    "packed_index",
+    "packed_samples",
     "relocate_samples",
     "sample_points",
     "sample_rays",
 ]
+
+
+class PackedSamples(NamedTuple):
+    """The valid samples of a RaySamples as flat lists (N,) each, ray by ray and in depth order
+    along each ray (the order of ``packed_index``): ray int64 row in the (R', S)
+    layout; t, delta metres; level, voxel_id int64."""
+
+    ray: torch.Tensor
+    t: torch.Tensor
+    delta: torch.Tensor
+    level: torch.Tensor
+    voxel_id: torch.Tensor
 
 
 @dataclass
@@ -50,6 +67,8 @@ class RaySamples:
     nearer to it than to any other kept sample (0 on padding); the quadrature weight that turns sums over
     samples of mixed steps (levels, thinning) into integrals along the ray.
     Only ``valid`` entries may be passed to the map and the field.
+    packed: the valid entries as flat lists, when the producer had them (``sample_rays`` does);
+    None: ``packed_samples`` gathers them from the padded fields.
     """
 
     t: torch.Tensor
@@ -58,6 +77,31 @@ class RaySamples:
     voxel_id: torch.Tensor
     ray_index: torch.Tensor
     delta: torch.Tensor
+    packed: PackedSamples | None = None
+
+
+def packed_index(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The packed layout of padded samples: (ray, column) (N,) int64 each, the valid entries of
+    valid (R, S) bool in row-major order, so ``x[packed_index(valid)]`` lists them ray by ray,
+    each ray's samples in their order along it (docs/conventions.md, section 4)."""
+    return torch.nonzero(valid, as_tuple=True)
+
+
+def gather_packed(x: torch.Tensor, at: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """``x[at]`` (N, ...) of padded per-sample values x (R, S, ...), at = ``packed_index``; an
+    index_select, as indexing with index tensors is 3x slower on CPU (docs/results.md)."""
+    r, s = x.shape[:2]
+    return x.reshape(r * s, *x.shape[2:]).index_select(0, at[0] * s + at[1])
+
+
+def packed_samples(samples: RaySamples) -> PackedSamples:
+    """The valid samples of ``samples`` as flat lists: those it carries, else gathered from its
+    padded fields at ``packed_index(samples.valid)``."""
+    if samples.packed is not None:
+        return samples.packed
+    at = packed_index(samples.valid)
+    fields = (samples.t, samples.delta, samples.level, samples.voxel_id)
+    return PackedSamples(at[0], *(gather_packed(x, at) for x in fields))
 
 
 def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -163,6 +207,8 @@ def _padded(s: _Samples, delta: torch.Tensor, n: torch.Tensor) -> RaySamples:
         to_rows(s.vid, flat, shape, -1),
         kept,
         to_rows(delta, flat, shape, 0.0),
+        # The flat lists themselves: rendering works on them, and would otherwise gather them back.
+        PackedSamples(row, s.t, delta, s.level, s.vid),
     )
 
 

@@ -33,7 +33,13 @@ from typing import NamedTuple, Protocol
 
 import torch
 
-from neuv_slam.render.sampling import RaySamples
+from neuv_slam.render.sampling import (
+    PackedSamples,
+    RaySamples,
+    gather_packed,
+    packed_index,
+    packed_samples,
+)
 
 __all__ = [
     "FieldQuery",
@@ -42,8 +48,6 @@ __all__ = [
     "corner_ids",
     "first_crossing",
     "first_crossing_packed",
-    "gather_packed",
-    "packed_index",
     "ray_sum",
     "render_packed",
     "render_rays",
@@ -122,20 +126,6 @@ def _log_weights(sdf: torch.Tensor, truncation: float) -> torch.Tensor:
     """log o = log sigmoid(x) + log sigmoid(-x) = -softplus(-x) - softplus(x), finite for every x."""
     x = sdf / truncation
     return -torch.nn.functional.softplus(-x) - torch.nn.functional.softplus(x)
-
-
-def packed_index(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The packed layout of padded samples: (ray, column) (N,) int64 each, the valid entries of
-    valid (R, S) bool in row-major order, so ``x[packed_index(valid)]`` lists them ray by ray,
-    each ray's samples in their order along it (docs/conventions.md, section 4)."""
-    return torch.nonzero(valid, as_tuple=True)
-
-
-def gather_packed(x: torch.Tensor, at: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """``x[at]`` (N, ...) of padded per-sample values x (R, S, ...), at = ``packed_index``; an
-    index_select, as indexing with index tensors is 3x slower on CPU (docs/results.md)."""
-    r, s = x.shape[:2]
-    return x.reshape(r * s, *x.shape[2:]).index_select(0, at[0] * s + at[1])
 
 
 def first_crossing_packed(
@@ -355,7 +345,7 @@ def render_samples(
     rays_d: torch.Tensor,
     truncation: float,
     surface_band: float | None = None,
-) -> tuple[RenderOut, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+) -> tuple[RenderOut, torch.Tensor, PackedSamples]:
     """The rendering of a ray batch from its samples: the field queried at each valid sample, then
     ``render_packed``. This is the one path tracking, mapping and image rendering take.
 
@@ -366,15 +356,13 @@ def render_samples(
     With a band, colour is decoded only for samples that can carry weight (inside the band around
     the first crossing, or on rays without one): the others weigh 0, and skipping them removes most
     of the decoder's cost. Returns (RenderOut of the R' rows of samples, its weights (N,); sdf (N,)
-    metres; at: ``packed_index(samples.valid)``, the (row, column) of each of the N valid samples).
+    metres; the N valid samples as flat lists, ``packed_samples(samples)``).
     """
-    kept, t = samples.ray_index, samples.t
-    at = packed_index(samples.valid)
-    ray, n_rays = at[0], t.shape[0]
-    t, delta = gather_packed(t, at), gather_packed(samples.delta, at)
-    origin = kept.index_select(0, ray)
+    packed = packed_samples(samples)
+    ray, t, delta, level, vid = packed
+    n_rays = samples.t.shape[0]
+    origin = samples.ray_index.index_select(0, ray)
     points = rays_o.index_select(0, origin) + t[:, None] * rays_d.index_select(0, origin)
-    level, vid = gather_packed(samples.level, at), gather_packed(samples.voxel_id, at)
     ids, rows = corner_ids(hmv, field, level, vid)
     uvw = hmv.local_coords(points, level, vid)
     sdf = field.query_sdf(ids, uvw, rows)
@@ -397,4 +385,4 @@ def render_samples(
     out = render_packed(
         sdf, rgb, t, ray, n_rays, truncation, delta, surface_band=surface_band, crossing=crossing
     )
-    return out, sdf, at
+    return out, sdf, packed

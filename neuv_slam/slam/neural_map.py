@@ -18,8 +18,8 @@ from neuv_slam.map.allocation import frame_points
 from neuv_slam.map.hashmv import AllocResult, HashMV
 from neuv_slam.render.losses import LossWeights, ray_losses, total_loss
 from neuv_slam.render.raycast import clip_to_box
-from neuv_slam.render.sampling import RaySamples, relocate_samples, sample_rays
-from neuv_slam.render.volume import RenderOut, gather_packed, render_samples
+from neuv_slam.render.sampling import PackedSamples, RaySamples, relocate_samples, sample_rays
+from neuv_slam.render.volume import RenderOut, render_samples
 from neuv_slam.slam.rays import FrameData, RayBatch
 
 __all__ = ["NeuralMap", "RayRender"]
@@ -42,14 +42,14 @@ class RayRender:
     """What one render of a ray batch gives: the compositing result, the samples and their SDF.
 
     kept: (R',) indices of the input rays that hit the map; sdf: (N,) metres at the N valid samples,
-    packed; at: their (row, column) in the samples' (R', S) layout (render.volume.packed_index).
+    packed; packed: those samples as flat lists (render.sampling.packed_samples).
     """
 
     out: RenderOut
     samples: RaySamples
     sdf: torch.Tensor
     kept: torch.Tensor
-    at: tuple[torch.Tensor, torch.Tensor]
+    packed: PackedSamples
 
 
 class NeuralMap:
@@ -185,8 +185,10 @@ class NeuralMap:
                 )
         band = cfg.surface_band * cfg.truncation if cfg.surface_band > 0 else None
         sharp = cfg.sharpness if cfg.sharpness > 0 else cfg.truncation
-        out, sdf, at = render_samples(self.hmv, self.field, samples, rays_o, rays_d, sharp, band)
-        return RayRender(out, samples, sdf, samples.ray_index, at)
+        out, sdf, packed = render_samples(
+            self.hmv, self.field, samples, rays_o, rays_d, sharp, band
+        )
+        return RayRender(out, samples, sdf, samples.ray_index, packed)
 
     def train_far(self, t_gt: torch.Tensor) -> torch.Tensor:
         """Far bound of rays with observed distance t_gt (R,): just past the truncation band behind it."""
@@ -231,8 +233,8 @@ class NeuralMap:
         args = (
             rr.out,
             rr.sdf,
-            gather_packed(rr.samples.t, rr.at),
-            rr.at[0],
+            rr.packed.t,
+            rr.packed.ray,
             rays.rgb_gt.index_select(0, k),
             t_gt,
             self.render_cfg.truncation,
