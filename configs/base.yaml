@@ -12,7 +12,7 @@ data:
   max_depth: 0.0
   crop_edge: 0
   # Frames decoded in a background thread while the last one is processed (never for a live
-  # camera): the same frames, 2-6 % more FPS on TUM fast (docs/results.md, "2026-12-18 (fourth session)").
+  # camera): the same frames, 1-6 % more FPS on TUM fast (docs/results.md, "2026-12-18 (fourth session)").
   prefetch: 2
 
 map:
