@@ -63,6 +63,21 @@ def test_decoder_layers_and_range():
         ColorDecoder(16, 32, 0)
 
 
+def test_decoder_equals_its_out_of_place_twin_with_gradients():
+    """The in-place ReLUs give the values and gradients of a decoder with plain ReLUs."""
+    d = ColorDecoder(16, 32, 3)
+    twin = nn.Sequential(*(nn.ReLU() if isinstance(m, nn.ReLU) else m for m in d.net))
+    x = torch.randn(200, 16, generator=torch.Generator().manual_seed(3))
+    grads = []
+    for net in (lambda f: d(f), lambda f: torch.sigmoid(twin(f))):
+        f = x.clone().requires_grad_(True)
+        out = net(f)
+        params = list(d.parameters())
+        grads.append((out.detach(), *torch.autograd.grad((out * out).sum(), [f, *params])))
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_query_color_is_decoder_of_interpolated_feature_and_gradcheck():
     f = _field("post")
     ids = torch.randint(0, 16, (3, 8))

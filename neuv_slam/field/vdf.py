@@ -78,7 +78,10 @@ class ColorDecoder(nn.Module):
         for i in range(layers):
             mods.append(_linear(widths[i], widths[i + 1], gen))
             if i < layers - 1:
-                mods.append(nn.ReLU())
+                # In place on the Linear's output, which its backward does not need: one (N,
+                # hidden) pass and buffer fewer, the same values (docs/results.md, "2026-12-18
+                # (fourth session)").
+                mods.append(nn.ReLU(inplace=True))
         self.net = nn.Sequential(*mods)
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
