@@ -79,8 +79,8 @@ class ColorDecoder(nn.Module):
             mods.append(_linear(widths[i], widths[i + 1], gen))
             if i < layers - 1:
                 # In place on the Linear's output, which its backward does not need: one (N,
-                # hidden) pass and buffer fewer, the same values (docs/results.md, "2026-12-18
-                # (fourth session)").
+                # hidden) buffer fewer to allocate and fill, the same values (docs/results.md,
+                # "2026-12-18 (fourth session)").
                 mods.append(nn.ReLU(inplace=True))
         self.net = nn.Sequential(*mods)
 
