@@ -231,8 +231,8 @@ class MappingConfig:
     keyframe_overlap: float = 0.7  # new keyframe when overlap with the last drops below (overlap)
     refine_poses: bool = True  # optimise keyframe poses (all but the first) while mapping
     keyframe_pixel_fraction: float = 0.05  # share of a keyframe's valid pixels kept for mapping
-    # Optimiser of the vertex SDF values and features. sparse_adam: torch.optim.SparseAdam on the
-    # rows a batch touched (lazy Adam: unseen vertices keep their values and moments; cost follows
+    # Optimiser of the vertex SDF values and features. sparse_adam: torch.optim.SparseAdam's update
+    # (slam.row_adam, the same values) on the rows a batch touched (lazy Adam: unseen vertices keep their values and moments; cost follows
     # the batch, so a mapping step costs the same in a room and in a building). adam: dense Adam over
     # every allocated vertex, as Vox-Fusion (cost follows the map).
     vertex_optimizer: Literal["sparse_adam", "adam"] = "sparse_adam"
