@@ -258,3 +258,18 @@ def test_pixel_pool_lists_the_valid_pixels_inside_the_border():
         assert all(r * 16 + c in expected for r, c in zip(v.tolist(), u.tolist(), strict=True))
     with pytest.raises(ValueError, match="no pixel with valid depth"):
         pixel_pool(torch.zeros(4, 4, dtype=torch.bool), 0)
+
+
+def test_a_frame_made_for_tracking_only_cannot_be_integrated(tmp_path_factory):
+    """to_device(edges=False) (the tracker process's frames) skips the Canny edges, which only
+    integration reads; integrating such a frame is an error naming it, not a map without dense
+    voxels."""
+    cfg = sf.slam_config(sf.scene_cache(tmp_path_factory))
+    system = SlamSystem(cfg, "cpu")
+    frame = make_dataset(cfg.data)[2]
+    tracked_only, full = system.to_device(frame, edges=False), system.to_device(frame)
+    assert tracked_only.edge is None and bool(full.edge.any())
+    assert torch.equal(tracked_only.depth, full.depth) and torch.equal(tracked_only.rgb, full.rgb)
+    with pytest.raises(ValueError, match="frame 2: made without its edges"):
+        system.mapper.step(tracked_only, torch.as_tensor(frame.c2w_gt).float())
+    assert system.nmap.hmv.num_vertices == 0

@@ -92,6 +92,10 @@ class NeuralMap:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The frame's valid depth back-projected at pose c2w (4, 4), every `point_stride`-th pixel:
         points (P, 3) world metres and is_edge (P,) bool (Canny edge pixels)."""
+        if frame.edge is None:
+            raise ValueError(
+                f"frame {frame.index}: made without its edges (to_device(edges=False))"
+            )
         k = frame.intrinsics
         return frame_points(
             frame.depth, frame.edge, k.fx, k.fy, k.cx, k.cy, c2w.detach(), point_stride

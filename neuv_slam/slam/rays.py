@@ -28,7 +28,8 @@ class FrameData:
     """A frame as tensors on one device.
 
     rgb: (H, W, 3) float32 [0, 1]; depth: (H, W) float32 z-depth metres, 0 = invalid;
-    edge: (H, W) bool Canny edges of the RGB; c2w_gt: (4, 4) float32 or None.
+    edge: (H, W) bool Canny edges of the RGB, None for a frame made to be tracked only;
+    c2w_gt: (4, 4) float32 or None.
     """
 
     index: int
@@ -36,7 +37,7 @@ class FrameData:
     depth_timestamp: float
     rgb: torch.Tensor
     depth: torch.Tensor
-    edge: torch.Tensor
+    edge: torch.Tensor | None
     c2w_gt: torch.Tensor | None
     intrinsics: Intrinsics
 
@@ -68,9 +69,15 @@ def concat_rays(batches: list[RayBatch]) -> RayBatch:
 
 
 def frame_to_device(
-    frame: Frame, device: torch.device | str, canny_low: float, canny_high: float
+    frame: Frame,
+    device: torch.device | str,
+    canny_low: float,
+    canny_high: float,
+    edges: bool = True,
 ) -> FrameData:
-    """Move a dataset frame to `device` and compute its Canny edge map (thresholds in 8-bit grey levels)."""
+    """Move a dataset frame to `device` and compute its Canny edge map (thresholds in 8-bit grey
+    levels); edges=False leaves `edge` None, for a frame that is only tracked (only integration
+    reads the edges)."""
     if not np.isfinite(frame.depth).all() or not np.isfinite(frame.rgb).all():
         raise ValueError(f"frame {frame.index}: non-finite values in rgb or depth")
     c2w = None
@@ -82,7 +89,9 @@ def frame_to_device(
         depth_timestamp=frame.depth_timestamp,
         rgb=torch.as_tensor(frame.rgb, dtype=torch.float32, device=device),
         depth=torch.as_tensor(frame.depth, dtype=torch.float32, device=device),
-        edge=torch.as_tensor(edge_mask(frame.rgb, canny_low, canny_high), device=device),
+        edge=torch.as_tensor(edge_mask(frame.rgb, canny_low, canny_high), device=device)
+        if edges
+        else None,
         c2w_gt=c2w,
         intrinsics=frame.intrinsics,
     )
