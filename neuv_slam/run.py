@@ -31,9 +31,8 @@ from neuv_slam.runs.folder import (
     is_complete,
     load_checkpoint,
 )
-from neuv_slam.runs.runner import run_slam
 
-__all__ = ["add_config_options", "build_parser", "main", "run_slam"]
+__all__ = ["add_config_options", "build_parser", "main"]
 
 CONFIG_FILE = "config.yaml"
 # Median depth of frame 0 outside this range (metres) means the depth scale is wrong, not the scene.
@@ -259,6 +258,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         save_config(cfg, out_dir / CONFIG_FILE, extra=info)
     print(f"{cfg.name}: {len(dataset)} frames of {dataset.name} {dataset.sequence} -> {out_dir}")
     log_handler = _open_log(out_dir / "log.txt")
+    # Imported here, not above: the two-process mode's children (spawn) import this module again
+    # as their __main__, and the runner brings the outputs' meshing and plotting (1 s a process).
+    from neuv_slam.runs.runner import run_slam
+
     try:
         metrics = run_slam(cfg, dataset, out_dir, resume=bool(args.resume))
     except (ConfigError, DatasetError, CheckpointError) as e:  # e.g. an image missing mid-run

@@ -207,3 +207,41 @@ def test_sigterm_stops_the_two_process_run_as_ctrl_c_does():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.05)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_the_tracker_applies_no_map_version_of_a_frame_too_recent():
+    """The tracker's map copy (workers._MapView): versions that arrive early wait until the frame
+    being tracked may see them, so the map each frame is tracked against, and the trajectory, do
+    not depend on the processes' timing; a lost version is an error."""
+    import queue
+    from types import SimpleNamespace
+
+    from neuv_slam.runs.workers import _MapView
+
+    applied = []
+    nmap = SimpleNamespace(
+        load_state_dict=lambda state: applied.append(("whole", state)),
+        apply_delta=lambda delta: applied.append(("delta", delta)),
+    )
+    maps = queue.Queue()
+    link = SimpleNamespace(
+        maps=maps, leaving=lambda: False, stop=SimpleNamespace(is_set=lambda: False)
+    )
+    view = _MapView(SimpleNamespace(nmap=nmap), link)
+    view.receive(block=False)  # nothing yet
+    assert view.received == -1
+    maps.put({"version": 0, "upto": 4, "nmap": "map", "start": 5, "motion": None})
+    for version, upto in ((1, 5), (2, 6), (3, 8)):  # frame 7 was not mapped
+        maps.put({"version": version, "upto": upto, "delta": f"d{version}"})
+    view.wait_for(3)  # all four have arrived, early
+    view.apply_upto(3)  # frame 5 with max_lag 2: the whole map only, though it holds frame 4
+    assert applied == [("whole", "map")] and (view.version, view.upto) == (0, 4)
+    view.apply_upto(5)
+    assert applied[1:] == [("delta", "d1")] and view.upto == 5
+    view.apply_upto(7)  # the map as the mapper left it after frame 7: that of frame 6
+    assert applied[2:] == [("delta", "d2")] and (view.version, view.upto) == (2, 6)
+    view.apply_upto(8)
+    assert applied[3:] == [("delta", "d3")] and view.version == 3
+    maps.put({"version": 5, "upto": 10, "delta": "d5"})
+    with pytest.raises(RuntimeError, match="map version 5 after 3: one lost"):
+        view.receive(block=False)

@@ -16,10 +16,16 @@ size, and the tracker never sees a half-updated or half-grown map. With dense ve
 the final state are plain pickled data, so that no tensor's lifetime depends on a process that
 may already have exited (a CPU tensor sent through a queue is fetched from its sender on receipt).
 
-Sync policy. Frame i is tracked against a map that has integrated every frame up to
-i - `slam.max_lag` (the lag is i minus the last frame the mapper finished; sequential mode has lag 1).
-The tracker blocks, polling, until the mapper is that far. The mapper maps every `mapping.every`-th
-frame it receives, as the sequential mode does. The observed lags go to metrics.json ("sync").
+Frames. The tracker reads the frames (data.prefetch, and the odometry measured ahead of tracking,
+SlamSystem.frames) and hands each to the mapper with its pose, so that a frame is read and decoded
+once; the tracker's copies skip the Canny edges, which only integration reads.
+
+Sync policy. Frame i is tracked against the map as the mapper left it after frame i - `slam.max_lag`
+(sequential mode: after frame i - 1); the first frames, against the map of frame 0. The tracker
+blocks, polling, until the mapper is that far, and holds back versions of later frames that arrive
+early, so that the trajectory does not depend on the two processes' timing. The mapper maps every
+`mapping.every`-th frame it receives, as the sequential mode does. The lags (i minus the last frame
+in the map used) go to metrics.json ("sync").
 
 Failure. A child that raises reports its traceback to the parent and exits non-zero; a child that
 dies without one (segfault, out-of-memory kill) is seen through its exit code. Either way the
@@ -43,6 +49,7 @@ children (`split_threads`); the mapper gets the larger half.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import queue
@@ -200,6 +207,8 @@ class _Supervisor:
             self._fail(who, detail)
         elif kind == "tracked":
             info = event[1]
+            if not self.tracked:
+                _warm_import("torch._dynamo")
             self.tracked.append(info)
             log.info(
                 "frame %d: tracked against map v%d (lag %d, %d vertices)",
@@ -228,6 +237,13 @@ class _Supervisor:
 
     def close(self) -> None:
         self.bar.close()
+
+
+def _warm_import(module: str) -> None:
+    """Import `module` in a background thread. For torch._dynamo: the first optimiser a process
+    builds imports it (1.1 s), and the parent builds the handed-over system's optimisers on the
+    run's critical path, where during the frames it idles."""
+    threading.Thread(target=importlib.import_module, args=(module,), daemon=True).start()
 
 
 def _join(procs: dict) -> None:
@@ -273,8 +289,8 @@ def _processes(ctx, link: Link, cfg: Config, checkpoint: str | None) -> dict:
 def _sync_metrics(cfg: Config, tracked: list[dict]) -> dict:
     lags = [t["lag"] for t in tracked]
     return {
-        "policy": "frame i is tracked against a map holding every frame up to "
-        "i - max_lag; lag = i - last frame the mapper had finished",
+        "policy": "frame i is tracked against the map as the mapper left it after frame "
+        "i - max_lag; lag = i - the last frame in that map",
         "max_lag": cfg.slam.max_lag,
         "lag_max": max(lags, default=None),
         "lag_mean": sum(lags) / len(lags) if lags else None,
@@ -330,13 +346,14 @@ def run_multiprocess(cfg: Config, dataset: RGBDDataset, out_dir: Path, resume: b
         with _sigint_sets(link.stop):
             _start_ignoring_sigint(procs)
             result = sup.wait_result()
+            # before the join: the mapper's exit takes some 0.6 s, in parallel with this
+            system = _handed_over(cfg, result, len(dataset), link.stop.is_set())
     except BaseException:
         link.abort.set()
         raise
     finally:
         sup.close()
         _join(procs)
-    system = _handed_over(cfg, result, len(dataset), link.stop.is_set())
     interrupted = system.frames_done < len(dataset)
     reason = "interrupted (SIGINT or SIGTERM) during the frames"
     if not interrupted:

@@ -44,8 +44,8 @@ class Link:
     """What the children share with the parent and with each other."""
 
     events: Any  # child -> parent: ("tracked" | "mapped" | "result" | "error", ...)
-    track: Any  # tracker -> mapper: {"index", "c2w" (4, 4) numpy, "iter_ms", "skipped", "retries",
-    # "align_ms"}
+    track: Any  # tracker -> mapper: {"index", "frame" (the dataset Frame: read and decoded once),
+    # "c2w" (4, 4) numpy, "iter_ms", "skipped", "retries", "align_ms"}
     maps: Any  # mapper -> tracker: map snapshots {"version", "upto", "nmap", ...}
     progress: Any  # mp.Array("q", 2): (last frame the mapper finished, map version after it)
     stop: Any  # Ctrl-C: finish the current frame, hand over the state
@@ -101,17 +101,22 @@ def child_main(role: str, body, threads: int, link: Link, *args) -> None:
 
 
 class _MapView:
-    """The tracker's copy of the map: the newest snapshot received so far."""
+    """The tracker's copy of the map. It applies a version only once the frame it is tracking
+    may see it (`apply_upto`), never one from a frame more recent, however early it arrives: the
+    map each frame is tracked against does not depend on the two processes' timing."""
 
     def __init__(self, system: SlamSystem, link: Link) -> None:
         self.system = system
         self.link = link
-        self.version = -1
+        self.version = -1  # applied
+        self.upto = -1  # the last frame the applied version holds
+        self.received = -1
+        self.waiting: list[dict] = []  # received, not yet applied (from frames too recent)
         self.first: dict | None = None
         self.sync_ms = 0.0  # spent applying map versions since the last frame
 
-    def refresh(self, block: bool) -> None:
-        """Apply every map version received so far, in order (block: wait for one, briefly)."""
+    def receive(self, block: bool) -> None:
+        """Take every map version that has arrived (block: wait for one, briefly)."""
         snaps = []
         try:
             snaps.append(
@@ -123,56 +128,68 @@ class _MapView:
             pass
         except (EOFError, OSError) as e:  # shared memory is fetched from its sender on receipt
             raise RuntimeError("lost a map version in transit: did the mapper exit?") from e
-        t0 = time.perf_counter()
         for snap in snaps:
-            if "nmap" in snap:  # version 0: the whole map, and where to start
+            if snap["version"] != self.received + 1:
+                raise RuntimeError(f"map version {snap['version']} after {self.received}: one lost")
+            self.received = snap["version"]
+            self.waiting.append(snap)
+
+    def apply_upto(self, frame: int) -> None:
+        """Apply, in order, the versions received that hold no frame after `frame` (version 0, the
+        whole map and where to start, always)."""
+        t0 = time.perf_counter()
+        while self.waiting and ("nmap" in self.waiting[0] or self.waiting[0]["upto"] <= frame):
+            snap = self.waiting.pop(0)
+            if "nmap" in snap:
                 self.system.nmap.load_state_dict(snap["nmap"])
                 self.first = snap
-            elif snap["version"] != self.version + 1:
-                raise RuntimeError(f"map version {snap['version']} after {self.version}: one lost")
             else:
                 self.system.nmap.apply_delta(snap["delta"])
-            self.version = snap["version"]
+            self.version, self.upto = snap["version"], snap["upto"]
         self.sync_ms += (time.perf_counter() - t0) * 1000
 
     def wait_for(self, version: int) -> None:
-        while self.version < version:
+        """Receive up to `version` (every version the mapper has published by then)."""
+        while self.received < version:
             if self.link.leaving() or self.link.stop.is_set():
                 raise _Leave
-            self.refresh(block=True)
+            self.receive(block=True)
 
 
 def track_loop(link: Link, cfg: Config, device: str) -> None:
-    """The tracker: wait for map version 0 (it says where to start), then track each frame against
-    the newest map received, holding back while the mapper is more than `slam.max_lag` behind."""
+    """The tracker: wait for map version 0 (it says where to start), then track each frame i
+    against the map as the mapper left it after frame i - `slam.max_lag`, waiting for that."""
     dataset = make_dataset(cfg.data)
     system = SlamSystem(cfg, device)
     fail_at = _fail_at("tracker")
     view = _MapView(system, link)
     view.wait_for(0)
+    view.apply_upto(-1)
     start = view.first["start"]
     system.start_from(view.first["motion"])
-    for i, frame in enumerate(dataset.frames(cfg.data.prefetch, start), start):
+    for i, (frame, ahead) in enumerate(system.frames(dataset, start), start):
         if link.stop.is_set():
             break
-        view.refresh(block=False)
-        while True:  # the sync policy
+        while True:  # the sync policy: the mapper has finished frame i - max_lag
             with link.progress.get_lock():
                 upto, version = int(link.progress[0]), int(link.progress[1])
             if i - upto <= cfg.slam.max_lag:
                 break
             if link.leaving() or link.stop.is_set():
                 raise _Leave
-            view.refresh(block=True)
+            view.receive(block=True)
         view.wait_for(version)
+        view.apply_upto(i - cfg.slam.max_lag)
         _maybe_fail("tracker", fail_at, i)
-        res = system.track(system.to_device(frame))
+        res = system.track(system.to_device(frame, edges=False), ahead)
         system.advance(res.c2w)
         pose = res.c2w.cpu().numpy()
-        msg = {"index": i, "c2w": pose, "iter_ms": res.iter_ms, "skipped": res.skipped}
-        link.track.put({**msg, "retries": res.retries, "align_ms": res.align_ms})
+        msg = {"index": i, "frame": frame, "c2w": pose, "iter_ms": res.iter_ms}
+        result = {"skipped": res.skipped, "retries": res.retries, "align_ms": res.align_ms}
+        link.track.put({**msg, **result})
         hmv = system.nmap.hmv
-        info = {"index": i, "lag": i - upto, "version": view.version, "vertices": hmv.num_vertices}
+        lag = i - view.upto
+        info = {"index": i, "lag": lag, "version": view.version, "vertices": hmv.num_vertices}
         link.events.put(("tracked", {**info, "sync_ms": view.sync_ms}))
         view.sync_ms = 0.0
     link.track.put(None)
@@ -211,9 +228,8 @@ class _Publisher:
 
 
 def _start_mapper(cfg: Config, device: str, checkpoint: str | None, fail_at: int | None):
-    """The mapper's system after frame 0 (or from `checkpoint`), the dataset and the run time
-    spent before a resume."""
-    dataset = make_dataset(cfg.data)
+    """The mapper's system after frame 0 (or from `checkpoint`) and the run time spent before a
+    resume. Later frames come from the tracker, which reads them."""
     system = SlamSystem(cfg, device)
     wall_before = 0.0
     if checkpoint:
@@ -222,17 +238,16 @@ def _start_mapper(cfg: Config, device: str, checkpoint: str | None, fail_at: int
         wall_before = float(state.get("wall_s", 0.0))
     else:
         _maybe_fail("mapper", fail_at, 0)
-        system.process(dataset[0])  # frame 0 anchors the map: no tracking
-    return system, dataset, wall_before
+        system.process(make_dataset(cfg.data)[0])  # frame 0 anchors the map: no tracking
+    return system, wall_before
 
 
 def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> None:
     """The mapper: bootstrap on frame 0 (or load `checkpoint`), publish version 0, then integrate and
     map each tracked pose, publishing a delta per mapping step; finally hand over the state."""
     fail_at = _fail_at("mapper")
-    system, dataset, wall_before = _start_mapper(cfg, device, checkpoint, fail_at)
+    system, wall_before = _start_mapper(cfg, device, checkpoint, fail_at)
     upto = system.frames_done - 1
-    frames = dataset.frames(cfg.data.prefetch, system.frames_done)
     versions = _Publisher(system, link)
     with link.progress.get_lock():
         link.progress[0], link.progress[1] = upto, versions.version
@@ -249,7 +264,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         if i != system.frames_done:
             raise RuntimeError(f"mapper expected frame {system.frames_done}, the tracker sent {i}")
         _maybe_fail("mapper", fail_at, i)
-        frame = next(frames)
+        frame = msg["frame"]
         c2w = torch.as_tensor(msg["c2w"], device=device)
         mapped = system.mapping_due and msg["skipped"] is None
         if mapped:
