@@ -58,7 +58,6 @@ tracking:
   damping: 1.0
   border: 20
   motion: auto           # gauss_newton: odometry and the last pose; paper: the last pose
-  odometry_ahead: true   # the odometry measured one frame ahead, in a background thread
   outlier_factor: 10.0
   early_stop: 1.0e-5
   stall_tol: 0.0          # gauss_newton: stop at a kept step gaining less (config.py)

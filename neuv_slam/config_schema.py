@@ -155,10 +155,6 @@ class TrackingConfig:
     # ICP (slam.odometry), then the last pose; auto, the method's own: zero for paper, odometry for
     # gauss_newton. The tracker starts from the guess that fits the frame best.
     motion: Literal["auto", "zero", "constant_velocity", "odometry"] = "auto"
-    # Measure the odometry one frame ahead in a background thread (slam.lookahead: the same
-    # values, computed on a second core while the frame before is tracked and mapped; a live
-    # camera is never read ahead).
-    odometry_ahead: bool = True
     outlier_factor: float = 10.0  # rays with depth error above factor x median are ignored
     # stop when an iteration moves the pose by less than this in every se(3) coordinate
     # (metres of translation, radians of rotation)

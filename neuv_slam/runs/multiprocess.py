@@ -16,9 +16,9 @@ size, and the tracker never sees a half-updated or half-grown map. With dense ve
 the final state are plain pickled data, so that no tensor's lifetime depends on a process that
 may already have exited (a CPU tensor sent through a queue is fetched from its sender on receipt).
 
-Frames. The tracker reads the frames (data.prefetch, and the odometry measured ahead of tracking,
-SlamSystem.frames) and hands each to the mapper with its pose, so that a frame is read and decoded
-once; the tracker's copies skip the Canny edges, which only integration reads.
+Frames. The tracker reads the frames (data.prefetch) and hands each to the mapper with its pose,
+so that a frame is read and decoded once; the tracker's copies skip the Canny edges, which only
+integration reads.
 
 Sync policy. Frame i is tracked against the map as the mapper left it after frame i - `slam.max_lag`
 (sequential mode: after frame i - 1); the first frames, against the map of frame 0. The tracker

@@ -103,7 +103,7 @@ def _process_frames(
     same_volume, convergence, viewer = monitors
     start = system.frames_done
     bar = tqdm(total=len(dataset), initial=start, desc=cfg.name, unit="frame")
-    frames = system.frames(dataset, start)
+    frames = dataset.frames(cfg.data.prefetch, start)
     with contextlib.closing(frames), contextlib.closing(bar):
         for i in range(start, len(dataset)):
             if stop.set and dataset.live:  # the end of a live camera's input, not of the run
@@ -114,8 +114,8 @@ def _process_frames(
             if stop.set:
                 return _Stop(f"interrupted ({stop.signal_name}) before frame {i}")
             try:
-                frame, ahead = next(frames)
-                system.process(frame, ahead)
+                frame = next(frames)
+                system.process(frame)
                 viewer.on_frame(system, frame)
                 clock.pause(same_volume.maybe_render(system, frame))
                 if convergence is not None:

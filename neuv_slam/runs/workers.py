@@ -167,7 +167,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
     view.apply_upto(-1)
     start = view.first["start"]
     system.start_from(view.first["motion"])
-    for i, (frame, ahead) in enumerate(system.frames(dataset, start), start):
+    for i, frame in enumerate(dataset.frames(cfg.data.prefetch, start), start):
         if link.stop.is_set():
             break
         while True:  # the sync policy: the mapper has finished frame i - max_lag
@@ -181,7 +181,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
         view.wait_for(version)
         view.apply_upto(i - cfg.slam.max_lag)
         _maybe_fail("tracker", fail_at, i)
-        res = system.track(system.to_device(frame, edges=False), ahead)
+        res = system.track(system.to_device(frame, edges=False))
         system.advance(res.c2w)
         pose = res.c2w.cpu().numpy()
         msg = {"index": i, "frame": frame, "c2w": pose, "iter_ms": res.iter_ms}

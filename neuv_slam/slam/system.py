@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import torch
 
 from neuv_slam.config import Config
-from neuv_slam.datasets.base import RGBDDataset
 from neuv_slam.datasets.frame import Frame
 from neuv_slam.slam.guard import MAX_LOST_IN_A_ROW, TrackingGuard
-from neuv_slam.slam.lookahead import AheadOdometry, odometry_ahead
 from neuv_slam.slam.mapper import Mapper
 from neuv_slam.slam.model_odometry import model_start
 from neuv_slam.slam.neural_map import NeuralMap
@@ -74,21 +72,10 @@ class SlamSystem:
         low, high = self.cfg.map.canny_low, self.cfg.map.canny_high
         return frame_to_device(frame, self.device, low, high, edges)
 
-    def frames(
-        self, dataset: RGBDDataset, start: int
-    ) -> Iterator[tuple[Frame, AheadOdometry | None]]:
-        """The dataset's frames from `start` as the runners read them (data.prefetch), each with
-        its odometry measured ahead (tracking.odometry_ahead), or None."""
-        frames = dataset.frames(self.cfg.data.prefetch, start)
-        ahead = self.cfg.tracking.odometry_ahead and not dataset.live
-        if ahead and motion_model(self.cfg.tracking) == "odometry":
-            return odometry_ahead(frames, self.device)
-        return ((frame, None) for frame in frames)
-
-    def process(self, frame: Frame, ahead: AheadOdometry | None = None) -> torch.Tensor:
+    def process(self, frame: Frame) -> torch.Tensor:
         """The whole per-frame algorithm: track, map if due, record. Returns the final c2w (4, 4)."""
         fd = self.to_device(frame)
-        res = self.track(fd, ahead)
+        res = self.track(fd)
         self.tracking_loss = res.loss
         c2w = res.c2w
         if self.mapping_due and res.skipped is None:
@@ -96,11 +83,10 @@ class SlamSystem:
         self.record(frame, c2w, res.iter_ms, res.skipped, res.retries, res.align_ms)
         return c2w
 
-    def track(self, frame: FrameData, ahead: AheadOdometry | None = None) -> TrackResult:
+    def track(self, frame: FrameData) -> TrackResult:
         """The frame's pose: the anchor (initial_pose) before any frame was booked, else tracked
         against the map from the motion model's guesses (tracking.motion; odometry is measured
-        from the last frame tracked and accepted, `_reference`; `ahead` is used where it was
-        measured against that frame, odometry_ahead). A frame without enough
+        from the last frame tracked and accepted, `_reference`). A frame without enough
         valid depth (MIN_VALID_DEPTH_FRACTION), or whose rays all miss the map, is skipped: its
         pose is the prediction and `skipped` says why."""
         if self._last is None:
@@ -114,11 +100,8 @@ class SlamSystem:
             reason = f"valid depth at {n_valid} of {n_pixels} pixels"
             return TrackResult(guess[0], float("nan"), 0, [], reason)
         if motion == "odometry" and self._reference is not None:
-            depth, c2w, reference = self._reference
-            if ahead is not None and ahead.reference == reference:
-                moved = ahead.motion()
-            else:
-                moved, _ = frame_to_frame(frame.depth, depth, frame.intrinsics)
+            depth, c2w, _ = self._reference
+            moved, _ = frame_to_frame(frame.depth, depth, frame.intrinsics)
             guess = torch.cat([(c2w @ moved)[None], guess])
         res = self._guarded(
             frame, guess, prediction=guess[-1] if motion == "odometry" else guess[0]
