@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
+from neuv_slam.run import add_config_options
 from neuv_slam.slam.system import SlamSystem
 
 
@@ -64,8 +65,7 @@ def time_iterations(cfg, frames: int, tracks: int, maps: int) -> dict[str, float
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("config")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--preset", default=None)
+    add_config_options(parser)
     parser.add_argument("--frames", type=int, default=5, help="frames processed first")
     parser.add_argument("--tracks", type=int, default=8, help="trackings of the next frame")
     parser.add_argument("--maps", type=int, default=4, help="mappings of the next frame")

@@ -20,6 +20,7 @@ from torch.profiler import ProfilerActivity, profile
 from neuv_slam.config import load_config
 from neuv_slam.datasets import make_dataset
 from neuv_slam.metrics.timing import cpu_model
+from neuv_slam.run import add_config_options
 from neuv_slam.slam.system import SlamSystem
 
 
@@ -42,8 +43,7 @@ def _table(prof, iters: int, top: int) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("config")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--preset", default=None)
+    add_config_options(parser)
     parser.add_argument("--frames", type=int, default=8, help="frames processed before profiling")
     parser.add_argument("--iters", type=int, default=10, help="iterations profiled per stage")
     parser.add_argument("--top", type=int, default=15, help="operators listed per stage")
