@@ -288,7 +288,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         _close_log(log_handler)
     if "ate" in metrics:
         print(f"ATE RMSE {metrics['ate']['rmse_cm']:.2f} cm over {metrics['frames']} frames")
-    print(f"finished: {out_dir} ({metrics['timing']['fps']:.2f} FPS)")
+    timing = metrics["timing"]
+    rate = f"{timing['fps']:.2f} FPS"
+    if timing["refinement_s"] > 0:
+        rate += f"; {timing['online_fps']:.2f} without the {timing['refinement_s']:.0f} s final refinement"
+    print(f"finished: {out_dir} ({rate})")
     return 0
 
 

@@ -104,7 +104,10 @@ def test_a_paused_refinement_resumes_to_the_same_end(tmp_path, make_folder):
     resumed = SlamSystem(cfg, "cpu")
     resumed.load_state_dict(state)
     assert state["mapper"]["paused_refinement"]["done"] == 3
+    before = state["refinement_s"]
+    assert before > 0 and resumed.refinement_s == before  # its time so far travels with it
     assert resumed.finish()
+    assert resumed.refinement_s > before
     for a, b in zip(whole.mapper.keyframes, resumed.mapper.keyframes, strict=True):
         assert torch.equal(a.c2w, b.c2w)
     for (name, a), b in zip(

@@ -106,6 +106,10 @@ def test_metrics_keys(run_dir):
     for key in ("tracking_ms_per_iter", "mapping_ms_per_iter", "wall_s", "fps"):
         assert timing[key] > 0, key
     assert timing["fps"] == pytest.approx(sf.N_FRAMES / timing["wall_s"])
+    # The fixture's run ends with a refinement (mapping.final_iters=20): online_fps leaves it out.
+    assert 0 < timing["refinement_s"] < timing["wall_s"]
+    online = sf.N_FRAMES / (timing["wall_s"] - timing["refinement_s"])
+    assert timing["online_fps"] == pytest.approx(online) and timing["online_fps"] > timing["fps"]
     memory = m["memory"]
     for key in ("embedding_mb", "decoder_mb", "sparse_voxels", "dense_voxels", "vertices"):
         assert memory[key] > 0, key

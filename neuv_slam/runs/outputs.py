@@ -106,6 +106,7 @@ def _render_views(system_nmap, dataset: RGBDDataset, traj: Trajectory, cfg: Conf
 
 def _timing(system: SlamSystem, wall_s: float) -> dict:
     n = len(system.traj.indices)
+    online_s = wall_s - system.refinement_s
     return {
         "tracking_ms_per_iter": float(np.mean(system.tracking_ms)) if system.tracking_ms else None,
         "mapping_ms_per_iter": float(np.mean(system.mapper.iter_ms))
@@ -114,10 +115,14 @@ def _timing(system: SlamSystem, wall_s: float) -> dict:
         "tracking_sdf_ms_per_frame": float(np.mean(system.align_ms)) if system.align_ms else None,
         "wall_s": wall_s,
         "fps": n / wall_s if wall_s > 0 else None,
+        "refinement_s": system.refinement_s,
+        "online_fps": n / online_s if online_s > 0 else None,
         "protocol": "fps = processed frames / wall-clock seconds of the whole run "
-        "(loading, tracking, mapping; outputs excluded); per-iteration times are means of "
-        "perf_counter (CPU) around one optimiser iteration; tracking_sdf_ms_per_frame: the "
-        "point-to-SDF stage before them (tracking.sdf_iters), per frame, None without one",
+        "(loading, tracking, mapping, the final refinement; outputs excluded); online_fps the "
+        "same without the final refinement's refinement_s (the rate of the frames themselves, "
+        "as a live camera sees it); per-iteration times are means of perf_counter (CPU) around "
+        "one optimiser iteration; tracking_sdf_ms_per_frame: the point-to-SDF stage before "
+        "them (tracking.sdf_iters), per frame, None without one",
     }
 
 

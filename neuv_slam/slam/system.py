@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from collections.abc import Callable
 
 import torch
@@ -56,6 +57,7 @@ class SlamSystem:
         self.tracking_loss = float("nan")  # the last frame's tracking loss (NaN: not tracked)
         self.tracking_ms: list[float] = []
         self.align_ms: list[float] = []  # per frame with a point-to-SDF stage
+        self.refinement_s = 0.0  # wall seconds of the final refinement (finish), over resumes
         self._last: torch.Tensor | None = None
         self._prev: torch.Tensor | None = None
         self.frames_done = 0
@@ -229,7 +231,11 @@ class SlamSystem:
             log.info(
                 "final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes)
             )
-        return self.mapper.refine_keyframes(n, stop)
+        t0 = time.perf_counter()
+        try:
+            return self.mapper.refine_keyframes(n, stop)
+        finally:
+            self.refinement_s += time.perf_counter() - t0
 
     @property
     def last_pose(self) -> torch.Tensor | None:
@@ -249,6 +255,7 @@ class SlamSystem:
             "traj": self.traj.state_dict(),
             "tracking_ms": list(self.tracking_ms),
             "align_ms": list(self.align_ms),
+            "refinement_s": self.refinement_s,
             "last": self._last,
             "prev": self._prev,
             "reference": self._reference,
@@ -267,6 +274,7 @@ class SlamSystem:
         self.traj = Trajectory.from_state_dict(state["traj"])
         self.tracking_ms = list(state["tracking_ms"])
         self.align_ms = list(state.get("align_ms", []))  # older checkpoints: none
+        self.refinement_s = float(state.get("refinement_s", 0.0))
         self._last, self._prev = state["last"], state["prev"]
         self._reference = state["reference"]
         self.frames_done = state["frames_done"]
