@@ -97,6 +97,7 @@ def test_a_paused_refinement_resumes_to_the_same_end(tmp_path, make_folder):
 
     whole = mapped()
     assert whole.finish()
+    assert whole.refinement_s > 0
     paused = mapped()
     steps = iter(range(100))
     assert not paused.finish(lambda: next(steps) >= 3)
@@ -115,6 +116,10 @@ def test_a_paused_refinement_resumes_to_the_same_end(tmp_path, make_folder):
     ):
         assert torch.equal(a, b), name
     assert resumed.mapper.state_dict()["paused_refinement"] is None
+    # Without a refinement nothing is counted: online_fps is then fps (runs.outputs).
+    none = SlamSystem(load_config(_config(tmp_path, root), ["mapping.final_iters=0"]), "cpu")
+    none.process(ds[0])
+    assert none.finish() and none.refinement_s == 0.0
 
 
 @pytest.mark.slow

@@ -227,10 +227,9 @@ class SlamSystem:
         Mapper.refinement_steps). Returns False if stop() paused it (Mapper.refine_keyframes;
         finish again to go on)."""
         n = self.mapper.refinement_steps()
-        if n > 0:
-            log.info(
-                "final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes)
-            )
+        if n <= 0:
+            return self.mapper.refine_keyframes(n, stop)
+        log.info("final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes))
         t0 = time.perf_counter()
         try:
             return self.mapper.refine_keyframes(n, stop)
