@@ -228,7 +228,7 @@ class SlamSystem:
         finish again to go on)."""
         n = self.mapper.refinement_steps()
         if n <= 0:
-            return self.mapper.refine_keyframes(n, stop)
+            return True
         log.info("final refinement: %d iterations over %d keyframes", n, len(self.mapper.keyframes))
         t0 = time.perf_counter()
         try:
