@@ -152,6 +152,20 @@ def test_children_leave_when_the_parent_dies(tmp_path, cache):
     sf.assert_gone(sf.child_pids(out / "log.txt"), timeout=10)
 
 
+def test_a_child_blocked_in_a_read_leaves_when_the_parent_dies(tmp_path, cache):
+    """A mapper stuck for good in a read (as on a queue message whose writer was killed halfway,
+    NEUV_SLAM_FAIL_KIND=block) cannot reach its loop's checks: its watch on the parent ends it."""
+    out = tmp_path / "run"
+    args = sf.cli_args(cache, out, "slam.mode=multiprocess")
+    env = sf.cli_env(**{FAIL_ENV["mapper"]: "2", FAIL_KIND_ENV: "block"})
+    proc = sf.start_cli(args, env, tmp_path)
+    sf.wait_for_log(out / "log.txt", r" frame 1: \d+ sparse", proc, timeout=90)
+    time.sleep(1.0)  # the mapper reaches frame 2 and blocks
+    proc.kill()
+    proc.wait(timeout=10)
+    sf.assert_gone(sf.child_pids(out / "log.txt"), timeout=10)
+
+
 @pytest.mark.parametrize("optimizer", ["sparse_adam", "adam"])
 def test_map_deltas_keep_a_copy_equal_to_the_map(tmp_path_factory, optimizer):
     """The two-process mode's map sharing, in one process: a copy loaded once (version 0), then

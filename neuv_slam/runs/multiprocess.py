@@ -30,8 +30,10 @@ in the map used) go to metrics.json ("sync").
 Failure. A child that raises reports its traceback to the parent and exits non-zero; a child that
 dies without one (segfault, out-of-memory kill) is seen through its exit code. Either way the
 parent sets the abort event, joins the other child (terminating it after a few seconds) and raises
-ProcessFailed with the cause. Children also leave if the parent disappears. Every wait in every
-process is a poll with a timeout that checks those conditions, so nothing hangs.
+ProcessFailed with the cause. Every wait in every process is a poll with a timeout that checks
+those conditions, so nothing hangs. Children also leave if the parent disappears: a thread in each
+watches its parent and ends the process, since a blocked read does not return to the loop's checks
+(a queue message whose writer died halfway is waited for for ever).
 
 Ctrl-C. Children are started with SIGINT ignored (inherited from the start), so a terminal's
 Ctrl-C reaches only the parent, which sets the stop event: the tracker stops, the mapper finishes
@@ -40,8 +42,9 @@ run writes the outputs so far plus a checkpoint and raises Interrupted. `--resum
 mode. A second Ctrl-C aborts at once.
 
 Failure injection for tests: NEUV_SLAM_FAIL_MAPPER_AT=<i> / NEUV_SLAM_FAIL_TRACKER_AT=<i> make that
-process fail when it reaches dataset frame i: by raising, or with NEUV_SLAM_FAIL_KIND=kill by
-SIGKILL-ing itself (a crash without a traceback). The time of the failure is printed to stderr.
+process fail when it reaches dataset frame i: by raising, with NEUV_SLAM_FAIL_KIND=kill by
+SIGKILL-ing itself (a crash without a traceback), or with NEUV_SLAM_FAIL_KIND=block by blocking for
+good in a read. The time of the failure is printed to stderr.
 
 Threads. The parent's torch thread budget (torch.get_num_threads()) is split between the two
 children (`split_threads`); the mapper gets the larger half.

@@ -11,6 +11,7 @@ import os
 import queue
 import signal
 import sys
+import threading
 import time
 import traceback
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ __all__ = [
 FAIL_ENV = {"mapper": "NEUV_SLAM_FAIL_MAPPER_AT", "tracker": "NEUV_SLAM_FAIL_TRACKER_AT"}
 FAIL_KIND_ENV = "NEUV_SLAM_FAIL_KIND"
 POLL_S = 0.05  # every wait is a poll of this period that also checks stop / abort / parent
+PARENT_POLL_S = 0.2  # a child's watch on its parent (_leave_with_the_parent)
 _MAX_TB = 20000  # characters of a traceback sent to the parent (a pipe holds 64 KiB)
 
 
@@ -75,15 +77,29 @@ def _maybe_fail(role: str, fail_at: int | None, index: int) -> None:
         return
     when = f"{time.time():.3f}"
     print(f"neuv_slam: injected {role} failure at frame {index}, unix time {when}", file=sys.stderr)
-    if os.environ.get(FAIL_KIND_ENV, "raise") == "kill":
+    kind = os.environ.get(FAIL_KIND_ENV, "raise")
+    if kind == "kill":
         os.kill(os.getpid(), signal.SIGKILL)
+    if kind == "block":  # stuck for good in a read that no poll interrupts
+        os.read(os.pipe()[0], 1)
     raise RuntimeError(f"{role} failure injected at frame {index} ({FAIL_ENV[role]}) at {when}")
+
+
+def _leave_with_the_parent(parent_pid: int) -> None:
+    """Exit the process once its parent is gone, whatever the main thread is doing. The loops'
+    own checks (Link.leaving) cannot run while it is blocked: a queue read whose writer was
+    killed mid-message waits for the rest for ever (the reader holds the pipe's write end too,
+    so it never sees an end of file)."""
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(0)
 
 
 def child_main(role: str, body, threads: int, link: Link, *args) -> None:
     """Process entry point: run `body`, report any exception to the parent, exit accordingly."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
+    threading.Thread(target=_leave_with_the_parent, args=(link.parent_pid,), daemon=True).start()
     try:
         body(link, *args)
     except _Leave:
