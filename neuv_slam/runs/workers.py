@@ -200,9 +200,17 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
         res = system.track(system.to_device(frame, edges=False))
         system.advance(res.c2w)
         pose = res.c2w.cpu().numpy()
-        msg = {"index": i, "frame": frame, "c2w": pose, "iter_ms": res.iter_ms}
-        result = {"skipped": res.skipped, "retries": res.retries, "align_ms": res.align_ms}
-        link.track.put({**msg, **result})
+        link.track.put(
+            {
+                "index": i,
+                "frame": frame,
+                "c2w": pose,
+                "iter_ms": res.iter_ms,
+                "skipped": res.skipped,
+                "retries": res.retries,
+                "align_ms": res.align_ms,
+            }
+        )
         hmv = system.nmap.hmv
         lag = i - view.upto
         info = {"index": i, "lag": lag, "version": view.version, "vertices": hmv.num_vertices}
