@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from neuv_slam.metrics.trajectory import (
     ate,
+    ate_time_offsets,
     interpolate_poses,
     read_matrices,
     read_tum,
@@ -302,3 +303,59 @@ def test_interpolate_poses_keeps_samples_and_handles_one_pose():
         interpolate_poses(poses, t[:2], t)
     with pytest.raises(ValueError, match="non-finite"):
         interpolate_poses(poses, t, [np.nan])
+
+
+def _curve(t: np.ndarray) -> np.ndarray:
+    """A curved hand-held path: a time shift of it is no rigid motion (as it is of a screw)."""
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    rotvec = np.stack([0.2 * np.sin(t), 0.1 * t, 0.3 * np.cos(2 * t)], axis=1)
+    out[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    out[:, :3, 3] = np.stack([0.3 * np.sin(2 * t), 0.2 * np.cos(3 * t), 0.1 * t], axis=1)
+    return out
+
+
+def test_ate_time_offsets_finds_a_known_lag_against_the_closed_form():
+    # Images taken 30 ms before their timestamps, tracked perfectly, in another world frame.
+    gt_t = np.arange(0.0, 2.0, 0.01)
+    gt = _curve(gt_t)
+    gt[57] = np.nan  # a mocap dropout: dropped, not interpolated through
+    est_t = np.arange(0.02, 2.0, 1 / 30)  # the last frames fall beyond the GT when shifted later
+    est = _rigid([0.2, 0.1, -0.4], [0.3, 0.0, 1.0]) @ _curve(est_t - 0.03)
+    offsets = np.round(np.arange(-5, 6) * 0.01, 2)
+    rows = ate_time_offsets(est_t, est, gt_t, gt, offsets)
+    for dt, row in zip(offsets, rows, strict=True):
+        inside = (est_t + dt >= gt_t[0]) & (est_t + dt <= gt_t[-1])
+        ref = np.full_like(est, np.nan)
+        ref[inside] = _curve(est_t[inside] + dt)  # the motion itself, not its 100 Hz samples
+        expected = ate(est, ref)
+        assert row["offset_s"] == dt
+        assert row["n_frames_used"] == expected["n_frames_used"] == inside.sum()
+        # linear interpolation of the samples: h^2 / 8 |p''| <= 2e-3 cm
+        assert row["rmse_cm"] == pytest.approx(expected["rmse_cm"], abs=5e-3)
+    best = min(rows, key=lambda r: r["rmse_cm"])
+    assert best["offset_s"] == -0.03 and best["rmse_cm"] < 5e-3
+    assert min(rows[1]["rmse_cm"], rows[3]["rmse_cm"]) > 0.2  # 10 ms off: millimetres
+    with pytest.raises(ValueError, match="est times"):
+        ate_time_offsets(est_t[:-1], est, gt_t, gt, offsets)
+
+
+def test_time_offset_script_on_the_real_ground_truth(tmp_path, capsys):
+    import importlib.util
+
+    if not TUM_GT.exists():
+        pytest.skip(f"real data not found at {TUM_GT}")
+    gt_t, gt = read_tum(TUM_GT)
+    spec = importlib.util.spec_from_file_location(
+        "time_offset", Path(__file__).resolve().parents[1] / "scripts/time_offset.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    stamps = gt_t[50:450:3] + 0.004  # between the mocap samples, as image timestamps are
+    run = tmp_path / "run"
+    run.mkdir()
+    write_tum(run / "traj_est.tum", stamps, interpolate_poses(gt, gt_t, stamps - 0.02))
+    assert script.main([str(TUM_GT), str(run), "--max", "0.04", "--step", "0.01"]) == 0
+    out = capsys.readouterr().out
+    assert "best -20 ms: 0.000 cm (134 frames)" in out
+    assert script.main([str(TUM_GT), str(tmp_path / "missing")]) == 2
+    assert "no such trajectory" in capsys.readouterr().err

@@ -32,6 +32,7 @@ from neuv_slam.metrics.timing import (
 )
 from neuv_slam.metrics.trajectory import (
     ate,
+    ate_time_offsets,
     interpolate_poses,
     read_matrices,
     read_tum,
@@ -49,6 +50,7 @@ __all__ = [
     "StageTimer",
     "Timer",
     "ate",
+    "ate_time_offsets",
     "cull_mesh",
     "icp_align",
     "interpolate_poses",

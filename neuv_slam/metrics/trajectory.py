@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "ate",
+    "ate_time_offsets",
     "interpolate_poses",
     "read_matrices",
     "read_tum",
@@ -174,6 +175,46 @@ def ate(est: np.ndarray, gt: np.ndarray, align: Literal["rigid", "none"] = "rigi
             f"({len(gt) - n_used} skipped: non-finite GT pose); Euclidean position error in cm"
         ),
     }
+
+
+def ate_time_offsets(
+    est_t: np.ndarray,
+    est: np.ndarray,
+    gt_t: np.ndarray,
+    gt: np.ndarray,
+    offsets: np.ndarray,
+) -> list[dict]:
+    """The ATE with the estimate's timestamps shifted: a diagnostic of timing, not a metric.
+
+    est_t: (N,) seconds, est: (N, 4, 4) camera-to-world metres; gt_t: (M,) seconds strictly
+    increasing, gt: (M, 4, 4) the full-rate ground truth (rows with non-finite entries are
+    dropped); offsets: (K,) seconds. For each offset dt the ground truth is interpolated at
+    est_t + dt (interpolate_poses) and scored with `ate` (rigid alignment). A frame whose shifted
+    time falls outside the ground truth's time span is skipped (no extrapolation), so every offset
+    is scored on the frames it covers. If one offset scores far better than 0 for trackers that
+    share nothing (a neural map, frame-to-frame ICP, Open3D), the images' timestamps and the
+    ground truth's disagree by that much, and no tracker can score below that floor at 0.
+    Returns per offset {"offset_s", "rmse_cm", "n_frames_used"}.
+    """
+    est, gt = _check_poses("est", est), _check_poses("gt", gt)
+    est_t, gt_t = np.asarray(est_t, dtype=np.float64), np.asarray(gt_t, dtype=np.float64)
+    if est_t.shape != (len(est),) or gt_t.shape != (len(gt),):
+        raise ValueError(
+            f"ate_time_offsets: {est_t.shape} est times for {len(est)} poses, "
+            f"{gt_t.shape} gt times for {len(gt)} poses"
+        )
+    keep = np.isfinite(gt).all(axis=(1, 2))
+    gt_t, gt = gt_t[keep], gt[keep]
+    out = []
+    for dt in np.asarray(offsets, dtype=np.float64):
+        t = est_t + dt
+        query = (gt_t[0] <= t) & (t <= gt_t[-1])
+        ref = np.full_like(est, np.nan)
+        ref[query] = interpolate_poses(gt, gt_t, t[query])
+        res = ate(est, ref)
+        used = res["n_frames_used"]
+        out.append({"offset_s": float(dt), "rmse_cm": res["rmse_cm"], "n_frames_used": used})
+    return out
 
 
 def _rotation_angle(R: np.ndarray) -> np.ndarray:
