@@ -92,6 +92,21 @@ def test_child_crash_without_traceback(tmp_path, cache, monkeypatch, capfd, role
     assert not is_complete(out)
 
 
+def test_a_child_killed_halfway_through_an_event_fails_the_run(tmp_path, cache):
+    """The mapper dies (SIGKILL) after writing part of an event (NEUV_SLAM_FAIL_KIND=half): the
+    parent's read of it would wait for the rest for ever, yet the run must fail with the cause."""
+    out = tmp_path / "run"
+    args = sf.cli_args(cache, out, "slam.mode=multiprocess")
+    env = sf.cli_env(**{FAIL_ENV["mapper"]: "2", FAIL_KIND_ENV: "half"})
+    code, err = sf.run_cli(args, env, tmp_path, timeout=120)
+    exited = time.time()
+    assert code == 1, err
+    assert "the mapper process failed (died (killed by SIGKILL)" in err
+    assert exited - _failure_time(err) < FAILURE_TO_EXIT_S
+    assert not is_complete(out)
+    sf.assert_gone(sf.child_pids(out / "log.txt"))
+
+
 def test_ctrl_c_to_the_process_group_then_resume(tmp_path, cache):
     """A terminal's Ctrl-C reaches the parent and both children while the children are still
     starting up: they must ignore it from their first instruction, the parent must stop them

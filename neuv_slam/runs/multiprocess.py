@@ -31,9 +31,10 @@ Failure. A child that raises reports its traceback to the parent and exits non-z
 dies without one (segfault, out-of-memory kill) is seen through its exit code. Either way the
 parent sets the abort event, joins the other child (terminating it after a few seconds) and raises
 ProcessFailed with the cause. Every wait in every process is a poll with a timeout that checks
-those conditions, so nothing hangs. Children also leave if the parent disappears: a thread in each
-watches its parent and ends the process, since a blocked read does not return to the loop's checks
-(a queue message whose writer died halfway is waited for for ever).
+those conditions, so nothing hangs. A blocked read does not return to those checks (a queue
+message whose writer died halfway is waited for for ever), so the parent reads the children's
+events in a thread of its own, and children leave if the parent disappears: a thread in each
+watches its parent and ends the process.
 
 Ctrl-C. Children are started with SIGINT ignored (inherited from the start), so a terminal's
 Ctrl-C reaches only the parent, which sets the stop event: the tracker stops, the mapper finishes
@@ -43,8 +44,9 @@ mode. A second Ctrl-C aborts at once.
 
 Failure injection for tests: NEUV_SLAM_FAIL_MAPPER_AT=<i> / NEUV_SLAM_FAIL_TRACKER_AT=<i> make that
 process fail when it reaches dataset frame i: by raising, with NEUV_SLAM_FAIL_KIND=kill by
-SIGKILL-ing itself (a crash without a traceback), or with NEUV_SLAM_FAIL_KIND=block by blocking for
-good in a read. The time of the failure is printed to stderr.
+SIGKILL-ing itself (a crash without a traceback), with NEUV_SLAM_FAIL_KIND=block by blocking for
+good in a read, or with NEUV_SLAM_FAIL_KIND=half by SIGKILL-ing itself halfway through writing an
+event to the parent. The time of the failure is printed to stderr.
 
 Threads. The parent's torch thread budget (torch.get_num_threads()) is split between the two
 children (`split_threads`); the mapper gets the larger half.
@@ -159,6 +161,23 @@ class _Supervisor:
         self.bar = tqdm(total=total, initial=initial, desc=name, unit="frame")
         self.t0 = time.perf_counter()
         self.initial = initial
+        self.inbox: queue.Queue = queue.Queue()
+        self._closed = threading.Event()
+        threading.Thread(target=self._relay, name="neuv_slam-events", daemon=True).start()
+
+    def _relay(self) -> None:
+        """Move the children's events to `inbox`, in a thread of its own: an event whose writer
+        was killed halfway blocks its read for good (the parent holds the pipe's write end too,
+        so no end of file comes), and the supervisor must still see the dead child's exit code.
+        An exception of the read is handed on to be raised there."""
+        while not self._closed.is_set():
+            try:
+                self.inbox.put(self.link.events.get(timeout=POLL_S))
+            except queue.Empty:
+                continue
+            except BaseException as e:
+                self.inbox.put(e)
+                return
 
     def wait_result(self) -> dict:
         stop_deadline = None
@@ -177,9 +196,11 @@ class _Supervisor:
                 what = "exited without handing over its state" if exited[1] == 0 else "died"
                 self._fail(exited[0], f"{what} ({_exit_status(exited[1])}), no traceback")
             try:
-                event = self.link.events.get(timeout=POLL_S)
+                event = self.inbox.get(timeout=POLL_S)
             except queue.Empty:
                 continue
+            if isinstance(event, BaseException):
+                raise event
             if event[0] == "result":
                 return event[1]
             self._handle(event)
@@ -239,6 +260,7 @@ class _Supervisor:
         raise ProcessFailed(f"the {who} process failed:\n{detail.rstrip()}")
 
     def close(self) -> None:
+        self._closed.set()
         self.bar.close()
 
 

@@ -10,6 +10,7 @@ import io
 import os
 import queue
 import signal
+import struct
 import sys
 import threading
 import time
@@ -72,7 +73,7 @@ def _fail_at(role: str) -> int | None:
         raise ValueError(f"{FAIL_ENV[role]}={text!r}: expected a frame index") from None
 
 
-def _maybe_fail(role: str, fail_at: int | None, index: int) -> None:
+def _maybe_fail(role: str, fail_at: int | None, index: int, link: Link) -> None:
     if fail_at != index:
         return
     when = f"{time.time():.3f}"
@@ -82,6 +83,10 @@ def _maybe_fail(role: str, fail_at: int | None, index: int) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
     if kind == "block":  # stuck for good in a read that no poll interrupts
         os.read(os.pipe()[0], 1)
+    if kind == "half":  # killed halfway through an event, as a crash in a queue's feeder leaves it
+        header = struct.pack("!i", 1 << 20)  # multiprocessing's framing: a 1 MiB message ...
+        os.write(link.events._writer.fileno(), header + bytes(4096))  # ... of which 4 KiB come
+        os.kill(os.getpid(), signal.SIGKILL)
     raise RuntimeError(f"{role} failure injected at frame {index} ({FAIL_ENV[role]}) at {when}")
 
 
@@ -196,7 +201,7 @@ def track_loop(link: Link, cfg: Config, device: str) -> None:
             view.receive(block=True)
         view.wait_for(version)
         view.apply_upto(i - cfg.slam.max_lag)
-        _maybe_fail("tracker", fail_at, i)
+        _maybe_fail("tracker", fail_at, i, link)
         res = system.track(system.to_device(frame, edges=False))
         system.advance(res.c2w)
         pose = res.c2w.cpu().numpy()
@@ -251,7 +256,9 @@ class _Publisher:
         self.link.maps.put({"version": self.version, "upto": upto, "delta": delta})
 
 
-def _start_mapper(cfg: Config, device: str, checkpoint: str | None, fail_at: int | None):
+def _start_mapper(
+    cfg: Config, device: str, checkpoint: str | None, fail_at: int | None, link: Link
+):
     """The mapper's system after frame 0 (or from `checkpoint`) and the run time spent before a
     resume. Later frames come from the tracker, which reads them."""
     system = SlamSystem(cfg, device)
@@ -261,7 +268,7 @@ def _start_mapper(cfg: Config, device: str, checkpoint: str | None, fail_at: int
         system.load_state_dict(state)
         wall_before = float(state.get("wall_s", 0.0))
     else:
-        _maybe_fail("mapper", fail_at, 0)
+        _maybe_fail("mapper", fail_at, 0, link)
         system.process(make_dataset(cfg.data)[0])  # frame 0 anchors the map: no tracking
     return system, wall_before
 
@@ -270,7 +277,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
     """The mapper: bootstrap on frame 0 (or load `checkpoint`), publish version 0, then integrate and
     map each tracked pose, publishing a delta per mapping step; finally hand over the state."""
     fail_at = _fail_at("mapper")
-    system, wall_before = _start_mapper(cfg, device, checkpoint, fail_at)
+    system, wall_before = _start_mapper(cfg, device, checkpoint, fail_at, link)
     upto = system.frames_done - 1
     versions = _Publisher(system, link)
     with link.progress.get_lock():
@@ -287,7 +294,7 @@ def map_loop(link: Link, cfg: Config, device: str, checkpoint: str | None) -> No
         i = msg["index"]
         if i != system.frames_done:
             raise RuntimeError(f"mapper expected frame {system.frames_done}, the tracker sent {i}")
-        _maybe_fail("mapper", fail_at, i)
+        _maybe_fail("mapper", fail_at, i, link)
         frame = msg["frame"]
         c2w = torch.as_tensor(msg["c2w"], device=device)
         mapped = system.mapping_due and msg["skipped"] is None
