@@ -83,7 +83,7 @@ def _maybe_fail(role: str, fail_at: int | None, index: int, link: Link) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
     if kind == "block":  # stuck for good in a read that no poll interrupts
         os.read(os.pipe()[0], 1)
-    if kind == "half":  # killed halfway through an event, as a crash in a queue's feeder leaves it
+    if kind == "half":  # killed halfway through an event, as a kill during a queue write leaves it
         header = struct.pack("!i", 1 << 20)  # multiprocessing's framing: a 1 MiB message ...
         os.write(link.events._writer.fileno(), header + bytes(4096))  # ... of which 4 KiB come
         os.kill(os.getpid(), signal.SIGKILL)
