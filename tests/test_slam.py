@@ -145,3 +145,19 @@ def test_the_two_process_split_runs_the_same_algorithm(cache):
         mapper.record(ds[i], c2w, res.iter_ms)
     np.testing.assert_array_equal(np.stack(mapper.traj.c2w), np.stack(whole.traj.c2w))
     assert len(mapper.tracking_ms) == len(whole.tracking_ms) == 9
+
+
+@pytest.mark.parametrize("activation", ["pre", "none"])
+def test_the_other_sdf_activations_track_and_map(tmp_path, cache, activation):
+    """The activation ablation's other two settings run the whole per-frame algorithm (pre once
+    failed at the first tracked frame: its corner weights were built in place, which autograd
+    cannot follow to the pose)."""
+    from neuv_slam.datasets import make_dataset
+    from neuv_slam.runs.runner import run_slam
+
+    extra = (f"field.sdf_activation={activation}", "data.max_frames=8", "mapping.final_iters=0")
+    cfg = sf.slam_config(cache, *extra)
+    (tmp_path / "run").mkdir()
+    metrics = run_slam(cfg, make_dataset(cfg.data), tmp_path / "run")
+    assert metrics["complete"] is True and metrics["tracking"]["lost_frames"] == 0
+    assert metrics["ate"]["rmse_cm"] < 2.0

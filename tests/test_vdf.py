@@ -306,3 +306,57 @@ def test_initial_values_come_from_the_fields_generator():
             w, bias = layer.weight.detach().abs().max(), layer.bias.detach().abs().max()
             assert 0.8 * bound < float(w) <= bound and float(bias) <= bound
     assert 0.005 < float(a.feat.detach().std()) < 0.015  # feat_init_std = 0.01
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("sparse_grad", [False, True])
+@pytest.mark.parametrize("activation", ["post", "pre", "none"])
+def test_sdf_gradient_is_autograds(activation, sparse_grad, dtype):
+    """sdf_gradient (forward, no graph) against a backward pass through query_sdf: bit for bit
+    with post and none, within rounding with pre (autograd goes through the weights there)."""
+    f = _field(activation, cap=64, dtype=dtype)
+    f.sparse_grad = sparse_grad
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        f.sdf_raw.copy_(torch.randn(f.sdf_raw.shape, generator=g, dtype=dtype) * 0.3)
+    ids = torch.randint(0, 40, (300, 8), generator=g)
+    uvw = torch.rand(300, 3, generator=g, dtype=dtype).requires_grad_(True)
+    (ref,) = torch.autograd.grad(f.query_sdf(ids, uvw).sum(), uvw)
+    sdf, grad = f.sdf_gradient(ids, uvw)
+    assert sdf.shape == (300,) and grad.shape == (300, 3) and not grad.requires_grad
+    with torch.no_grad():
+        assert torch.equal(sdf, f.query_sdf(ids, uvw))
+    if activation == "pre":
+        torch.testing.assert_close(grad, ref)
+    else:
+        assert torch.equal(grad, ref)
+
+
+def test_local_coords_vjp_is_autograds_and_sdf_and_gradient_too():
+    """HashMV.local_coords_vjp against autograd through local_coords, on points of both levels
+    (dense voxels at edges); and slam.sdf_align.sdf_and_gradient, built on both, against a
+    backward pass through query_points: bit for bit."""
+    from neuv_slam.slam.sdf_align import sdf_and_gradient
+
+    g = torch.Generator().manual_seed(2)
+    hmv = HashMV(voxel_size=0.2)
+    seeds = torch.rand(60, 3, generator=g) * 2 - 1
+    hmv.allocate(seeds, torch.rand(60, generator=g) < 0.4)
+    f = VoxelField(4, 8, 3, "post", hmv.num_vertices, "cpu", sparse_grad=True)
+    with torch.no_grad():
+        f.sdf_raw.copy_(torch.randn(f.sdf_raw.shape, generator=g) * 0.3)
+    pts = (seeds[torch.randint(0, 60, (500,), generator=g)] + torch.randn(500, 3, generator=g) * 0.1)
+    level, vid = hmv.locate(pts)
+    keep = level >= 0
+    assert 0 < int((level == 1).sum()) and 0 < int((level == 0).sum()) and not bool(keep.all())
+    p = pts[keep].clone().requires_grad_(True)
+    weights = torch.randn(int(keep.sum()), 3, generator=g)
+    (ref,) = torch.autograd.grad((hmv.local_coords(p, level[keep], vid[keep]) * weights).sum(), p)
+    assert torch.equal(hmv.local_coords_vjp(weights, level[keep]), ref)
+
+    q = pts.clone().requires_grad_(True)
+    s_all, _, valid = f.query_points(hmv, q, color=False)
+    (ref,) = torch.autograd.grad(s_all.sum(), q)
+    index, sdf, grad = sdf_and_gradient(hmv, f, pts)
+    assert torch.equal(index, torch.nonzero(valid).squeeze(1))
+    assert torch.equal(sdf, s_all.detach()[index]) and torch.equal(grad, ref[index])

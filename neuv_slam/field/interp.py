@@ -19,7 +19,7 @@ import torch
 from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
-__all__ = ["interpolate", "interpolate_corners", "trilinear_weights"]
+__all__ = ["interpolate", "interpolate_corners", "interpolate_derivatives", "trilinear_weights"]
 
 
 def _axis_pairs(uvw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -32,8 +32,12 @@ def _corner_products(pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Te
     pairs of (N,) factors. Column by column into one tensor: broadcasting over (N, 2, 2, 2) is several
     times slower on CPU (its innermost dimension is 2), and stacking the columns 2x slower."""
     (x0, x1), (y0, y1), (z0, z1) = pairs
+    products = (x0 * y0, x0 * y1, x1 * y0, x1 * y1)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x0, y0, z0)):
+        # out= records no gradient: the same products out of place (interpolate_corners' uvw)
+        return torch.stack([c for p in products for c in (p * z0, p * z1)], dim=1)
     out = x0.new_empty(x0.shape[0], 8)
-    for i, p in enumerate((x0 * y0, x0 * y1, x1 * y0, x1 * y1)):
+    for i, p in enumerate(products):
         torch.mul(p, z0, out=out[:, 2 * i])  # into the column: one pass, not a product and a copy
         torch.mul(p, z1, out=out[:, 2 * i + 1])
     return out
@@ -116,6 +120,20 @@ def interpolate(values: torch.Tensor, vertex_ids: torch.Tensor, uvw: torch.Tenso
     return _Trilinear.apply(values, vertex_ids, uvw.to(values.dtype))
 
 
+def interpolate_derivatives(
+    values: torch.Tensor, vertex_ids: torch.Tensor, uvw: torch.Tensor
+) -> list[torch.Tensor]:
+    """d interpolate(values, vertex_ids, uvw) / d uvw[:, a] for a = 0, 1, 2, without autograd.
+
+    Shapes as in ``interpolate`` (not checked: a hot path). Returns three (N, C) tensors: the values
+    blended with the weights' derivatives, one embedding_bag per axis, as interpolate's backward
+    computes them."""
+    return [
+        F.embedding_bag(vertex_ids, values, per_sample_weights=d, mode="sum")
+        for d in _weight_derivatives(uvw)
+    ]
+
+
 class _Trilinear(torch.autograd.Function):
     """sum_c w_c(uvw) * values[ids[:, c]] without the (N, 8, C) corner tensor, forward or backward.
 
@@ -145,11 +163,6 @@ class _Trilinear(torch.autograd.Function):
                 for c in range(8):
                     grad_values.index_add_(0, ids[:, c], grad * weights[:, c : c + 1])
         if ctx.needs_input_grad[2]:
-            grad_uvw = torch.stack(
-                [
-                    (F.embedding_bag(ids, values, per_sample_weights=d, mode="sum") * grad).sum(1)
-                    for d in _weight_derivatives(uvw)
-                ],
-                dim=1,
-            )
+            derivatives = interpolate_derivatives(values, ids, uvw)
+            grad_uvw = torch.stack([(e * grad).sum(1) for e in derivatives], dim=1)
         return grad_values, None, grad_uvw
