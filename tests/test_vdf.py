@@ -345,7 +345,7 @@ def test_local_coords_vjp_is_autograds_and_sdf_and_gradient_too():
     f = VoxelField(4, 8, 3, "post", hmv.num_vertices, "cpu", sparse_grad=True)
     with torch.no_grad():
         f.sdf_raw.copy_(torch.randn(f.sdf_raw.shape, generator=g) * 0.3)
-    pts = (seeds[torch.randint(0, 60, (500,), generator=g)] + torch.randn(500, 3, generator=g) * 0.1)
+    pts = seeds[torch.randint(0, 60, (500,), generator=g)] + torch.randn(500, 3, generator=g) * 0.1
     level, vid = hmv.locate(pts)
     keep = level >= 0
     assert 0 < int((level == 1).sum()) and 0 < int((level == 0).sum()) and not bool(keep.all())
