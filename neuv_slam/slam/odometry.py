@@ -112,10 +112,9 @@ def icp_step(
     # d r / d rho = n, d r / d phi = x x n, for x <- x + phi x x + rho
     jac = torch.cat([n, torch.linalg.cross(x, n)], dim=1).double()
     weight = torch.where(ok, (_HUBER_M / r.abs().clamp_min(1e-12)).clamp(max=1.0), 0.0)
-    jtj = (jac.T * weight) @ jac
-    jtr = (jac.T * weight) @ r
-    jtj = jtj + 1e-9 * torch.eye(6, dtype=jtj.dtype, device=jtj.device)
-    return -torch.linalg.solve(jtj, jtr).to(T.dtype), count
+    jw = jac.T * weight
+    jtj = jw @ jac + 1e-9 * torch.eye(6, dtype=jw.dtype, device=jw.device)
+    return -torch.linalg.solve(jtj, jw @ r).to(T.dtype), count
 
 
 def _levels(width: int) -> list[int]:

@@ -38,9 +38,10 @@ def sdf_and_gradient(
     dev = field.sdf_raw.device
     level, voxel_id = hmv.locate(points)
     index = torch.nonzero(level >= 0).squeeze(1)
-    lv, vid = level[index], voxel_id[index]
+    lv, vid = level.index_select(0, index), voxel_id.index_select(0, index)
     ids = hmv.voxel_vertex_ids(lv, vid).to(dev)
-    uvw = hmv.local_coords(points.detach().to(index.device)[index], lv, vid).to(dev)
+    inside = points.detach().to(index.device).index_select(0, index)
+    uvw = hmv.local_coords(inside, lv, vid).to(dev)
     sdf, grad_uvw = field.sdf_gradient(ids, uvw)
     return index.to(dev), sdf, hmv.local_coords_vjp(grad_uvw, lv)
 
@@ -57,11 +58,11 @@ def sdf_residuals(
     rot = c2w[:3, :3]
     index, s, grad = sdf_and_gradient(hmv, field, pts_cam @ rot.T + c2w[:3, 3])
     near = torch.nonzero(s.abs() < band).squeeze(1)
-    index, s, grad = index[near], s[near], grad[near]
+    index, s, grad = (t.index_select(0, near) for t in (index, s, grad))
     # p_world = R (x + phi x x + rho) + t to first order: d/d rho = R, d/d phi = -R [x]_x, so
     # grad . d p = (R^T grad) . rho + (x cross R^T grad) . phi.
     g_cam = grad @ rot
-    jac = torch.cat([g_cam, torch.linalg.cross(pts_cam[index], g_cam)], dim=1)
+    jac = torch.cat([g_cam, torch.linalg.cross(pts_cam.index_select(0, index), g_cam)], dim=1)
     return index, s, jac
 
 
@@ -86,12 +87,13 @@ def align_to_sdf(
             break
         r, jac = r.double(), jac.double()
         w = (huber / r.abs().clamp_min(1e-12)).clamp(max=1.0)
-        jtj = (jac.T * w) @ jac
+        jw = jac.T * w
+        jtj = jw @ jac
         eye = torch.eye(6, dtype=jtj.dtype, device=jtj.device)
         # A relative and an absolute floor on the diagonal: points on one plane leave three
         # directions unconstrained.
         jtj = jtj + 1e-6 * torch.diag(jtj.diagonal()) + 1e-9 * eye
-        delta = -torch.linalg.solve(jtj, (jac.T * w) @ r).to(c2w.dtype)
+        delta = -torch.linalg.solve(jtj, jw @ r).to(c2w.dtype)
         c2w = c2w @ se3_exp(delta)
         if delta.abs().max() < early_stop:
             break
