@@ -3,12 +3,18 @@ convergence onto a known SDF (the corner of a room: floor and two walls)."""
 
 import math
 
+import pytest
 import torch
 
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.geometry import pose_distance, se3_exp, so3_exp
 from neuv_slam.map import HashMV
-from neuv_slam.slam.sdf_align import align_to_sdf, sdf_and_gradient, sdf_residuals
+from neuv_slam.slam.sdf_align import (
+    align_to_sdf,
+    field_sdf_gradient,
+    sdf_and_gradient,
+    sdf_residuals,
+)
 
 F64 = torch.float64
 TRUNC = 0.05
@@ -123,3 +129,48 @@ def test_too_few_points_leave_the_pose():
     c2w = _camera()
     far = torch.full((10, 3), 50.0, dtype=F64)  # nowhere near the map
     assert torch.equal(align_to_sdf(hmv, field, far, c2w, 5, 0.04, 0.01), c2w)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("sparse_grad", [False, True])
+@pytest.mark.parametrize("activation", ["post", "pre", "none"])
+def test_field_sdf_gradient_is_autograds(activation, sparse_grad, dtype):
+    """field_sdf_gradient (forward, no graph) against a backward pass through query_sdf: bit for
+    bit with post and none, within rounding with pre (autograd goes through the weights there)."""
+    g = torch.Generator().manual_seed(5)
+    field = VoxelField(4, 8, 3, activation, 64, "cpu", dtype=dtype, sparse_grad=sparse_grad)
+    with torch.no_grad():
+        field.sdf_raw.copy_(torch.randn(field.sdf_raw.shape, generator=g, dtype=dtype) * 0.3)
+    ids = torch.randint(0, 40, (300, 8), generator=g)
+    uvw = torch.rand(300, 3, generator=g, dtype=dtype).requires_grad_(True)
+    (ref,) = torch.autograd.grad(field.query_sdf(ids, uvw).sum(), uvw)
+    sdf, grad = field_sdf_gradient(field, ids, uvw)
+    assert sdf.shape == (300,) and grad.shape == (300, 3) and not grad.requires_grad
+    with torch.no_grad():
+        assert torch.equal(sdf, field.query_sdf(ids, uvw))
+    if activation == "pre":
+        torch.testing.assert_close(grad, ref)
+    else:
+        assert torch.equal(grad, ref)
+
+
+def test_sdf_and_gradient_is_a_backward_pass_bit_for_bit():
+    """On float32 points of both levels (dense voxels at edges), some outside the map, with
+    sparse gradients on (as in tracking): the same index, SDF and spatial gradient as autograd
+    through query_points."""
+    g = torch.Generator().manual_seed(2)
+    hmv = HashMV(voxel_size=0.2)
+    seeds = torch.rand(60, 3, generator=g) * 2 - 1
+    hmv.allocate(seeds, torch.rand(60, generator=g) < 0.4)
+    field = VoxelField(4, 8, 3, "post", hmv.num_vertices, "cpu", sparse_grad=True)
+    with torch.no_grad():
+        field.sdf_raw.copy_(torch.randn(field.sdf_raw.shape, generator=g) * 0.3)
+    pts = seeds[torch.randint(0, 60, (500,), generator=g)] + torch.randn(500, 3, generator=g) / 10
+    level, _ = hmv.locate(pts)
+    assert int((level == 1).sum()) > 0 and int((level == 0).sum()) > 0 and int((level < 0).sum())
+    q = pts.clone().requires_grad_(True)
+    s_all, _, valid = field.query_points(hmv, q, color=False)
+    (ref,) = torch.autograd.grad(s_all.sum(), q)
+    index, sdf, grad = sdf_and_gradient(hmv, field, pts)
+    assert torch.equal(index, torch.nonzero(valid).squeeze(1))
+    assert torch.equal(sdf, s_all.detach()[index]) and torch.equal(grad, ref[index])

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Literal
 import torch
 from torch import nn
 
-from neuv_slam.field.interp import interpolate, interpolate_corners, interpolate_derivatives
+from neuv_slam.field.interp import interpolate, interpolate_corners
 from neuv_slam.field.storage import grow_parameter, grown_capacity
 from neuv_slam.geometry import invert_pose, transform_points
 
@@ -230,30 +230,6 @@ class VoxelField(nn.Module):
             return interpolate_corners(torch.tanh(corners), uvw)[:, 0]
         s = interpolate(table, ids, uvw)[:, 0]
         return torch.tanh(s) if self.activation == "post" else s
-
-    def sdf_gradient(
-        self, vertex_ids: torch.Tensor, uvw: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The activated SDF (N,) metres at points given as in ``query_sdf`` and its gradient
-        d sdf / d uvw (N, 3), computed forward, without a graph: a third of the cost of a
-        backward pass through query_sdf. With the ``post`` and ``none`` activations both equal
-        autograd's bit for bit (tests/test_vdf.py), for ``pre`` within rounding."""
-        self._check_query(vertex_ids, uvw, None)
-        with torch.no_grad():
-            raw, uvw = self.sdf_raw, uvw.to(self.sdf_raw.dtype)
-            if self.activation == "pre":
-                corners = raw.index_select(0, vertex_ids.reshape(-1)).reshape(-1, 8, 1)
-                sdf = interpolate_corners(torch.tanh(corners), uvw)[:, 0]
-                rows, local = torch.unique(vertex_ids, return_inverse=True)
-                return sdf, torch.cat(interpolate_derivatives(torch.tanh(raw[rows]), local, uvw), 1)
-            s = interpolate(raw, vertex_ids, uvw)[:, 0]
-            grads = [e[:, 0] for e in interpolate_derivatives(raw, vertex_ids, uvw)]
-            if self.activation == "none":
-                return s, torch.stack(grads, 1)
-            sdf = torch.tanh(s)
-            # tanh's derivative by autograd's own kernel (1 - y^2 in one rounding, not two)
-            slope = torch.ops.aten.tanh_backward(torch.ones_like(sdf), sdf)
-            return sdf, torch.stack([g * slope for g in grads], 1)
 
     def query_color(
         self, vertex_ids: torch.Tensor, uvw: torch.Tensor, rows: torch.Tensor | None = None

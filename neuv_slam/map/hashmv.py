@@ -316,13 +316,6 @@ class HashMV:
         edge = (2 - level).to(q.dtype)[:, None]  # voxel edge in dense-lattice units
         return (q / edge - key.to(q.dtype)).clamp(0.0, 1.0)
 
-    def local_coords_vjp(self, grad_uvw: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
-        """d / d points from d / d uvw (N, 3) through ``local_coords`` of points at their own
-        voxels' levels (N,) int64: divided by the voxel edge, as autograd's backward divides. The
-        clamp there passes every gradient: a point's uvw in its own voxel lies in [0, 1]."""
-        edge = (2 - level.to(grad_uvw.device)).to(grad_uvw.dtype)[:, None]
-        return grad_uvw / edge / self.dense_size
-
     def vertex_positions(
         self, vertex_ids: torch.Tensor, dtype: torch.dtype = torch.float32
     ) -> torch.Tensor:

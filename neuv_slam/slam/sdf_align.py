@@ -15,14 +15,39 @@ from __future__ import annotations
 
 import torch
 
+from neuv_slam.field.interp import interpolate, interpolate_corners, interpolate_derivatives
 from neuv_slam.field.vdf import VoxelField
 from neuv_slam.geometry import se3_exp
 from neuv_slam.map.hashmv import HashMV
 
-__all__ = ["align_to_sdf", "sdf_and_gradient", "sdf_residuals"]
+__all__ = ["align_to_sdf", "field_sdf_gradient", "sdf_and_gradient", "sdf_residuals"]
 
 # Fewer points than this on the surface band: no step (the pose is not constrained).
 MIN_POINTS = 50
+
+
+def field_sdf_gradient(
+    field: VoxelField, vertex_ids: torch.Tensor, uvw: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The field's activated SDF (N,) metres at points given as in ``VoxelField.query_sdf``
+    (vertex_ids (N, 8) int64, uvw (N, 3)) and its gradient d sdf / d uvw (N, 3), computed
+    forward, without a graph. With the ``post`` and ``none`` activations both equal a backward
+    pass through query_sdf bit for bit (tests/test_sdf_align.py), for ``pre`` within rounding."""
+    with torch.no_grad():
+        raw, uvw = field.sdf_raw, uvw.to(field.sdf_raw.dtype)
+        if field.activation == "pre":
+            corners = raw.index_select(0, vertex_ids.reshape(-1)).reshape(-1, 8, 1)
+            sdf = interpolate_corners(torch.tanh(corners), uvw)[:, 0]
+            rows, local = torch.unique(vertex_ids, return_inverse=True)
+            return sdf, torch.cat(interpolate_derivatives(torch.tanh(raw[rows]), local, uvw), 1)
+        s = interpolate(raw, vertex_ids, uvw)[:, 0]
+        grads = [e[:, 0] for e in interpolate_derivatives(raw, vertex_ids, uvw)]
+        if field.activation == "none":
+            return s, torch.stack(grads, 1)
+        sdf = torch.tanh(s)
+        # tanh's derivative by autograd's own kernel (1 - y^2 in one rounding, not two)
+        slope = torch.ops.aten.tanh_backward(torch.ones_like(sdf), sdf)
+        return sdf, torch.stack([g * slope for g in grads], 1)
 
 
 def sdf_and_gradient(
@@ -31,9 +56,9 @@ def sdf_and_gradient(
     """The field's SDF and its spatial gradient at world points (N, 3) metres.
 
     Returns index (M,) int64 of the points inside allocated voxels, sdf (M,) metres there and
-    grad (M, 3) d sdf / d point (world axes), on the field's device. The gradient is computed
-    forward (VoxelField.sdf_gradient, then HashMV.local_coords_vjp), equal bit for bit to a
-    backward pass through field.query_points, at a third of its cost.
+    grad (M, 3) d sdf / d point (world axes), on the field's device. Computed forward
+    (field_sdf_gradient), equal bit for bit to a backward pass through field.query_points, at a
+    third of its cost.
     """
     dev = field.sdf_raw.device
     level, voxel_id = hmv.locate(points)
@@ -41,9 +66,12 @@ def sdf_and_gradient(
     lv, vid = level.index_select(0, index), voxel_id.index_select(0, index)
     ids = hmv.voxel_vertex_ids(lv, vid).to(dev)
     inside = points.detach().to(index.device).index_select(0, index)
-    uvw = hmv.local_coords(inside, lv, vid).to(dev)
-    sdf, grad_uvw = field.sdf_gradient(ids, uvw)
-    return index.to(dev), sdf, hmv.local_coords_vjp(grad_uvw, lv)
+    sdf, grad_uvw = field_sdf_gradient(field, ids, hmv.local_coords(inside, lv, vid).to(dev))
+    # Through HashMV.local_coords, uvw = p / dense_size / edge - key, edge 2 (sparse) or 1 (dense)
+    # dense edges, divided in autograd's order; its clamp passes every gradient of a point in its
+    # own voxel, whose uvw lies in [0, 1].
+    edge = (2 - lv.to(dev)).to(grad_uvw.dtype)[:, None]
+    return index.to(dev), sdf, grad_uvw / edge / hmv.dense_size
 
 
 def sdf_residuals(
