@@ -36,10 +36,10 @@ def field_sdf_gradient(
     with torch.no_grad():
         raw, uvw = field.sdf_raw, uvw.to(field.sdf_raw.dtype)
         if field.activation == "pre":
-            corners = raw.index_select(0, vertex_ids.reshape(-1)).reshape(-1, 8, 1)
-            sdf = interpolate_corners(torch.tanh(corners), uvw)[:, 0]
-            rows, local = torch.unique(vertex_ids, return_inverse=True)
-            return sdf, torch.cat(interpolate_derivatives(torch.tanh(raw[rows]), local, uvw), 1)
+            corners = torch.tanh(raw.index_select(0, vertex_ids.reshape(-1))).reshape(-1, 8, 1)
+            own = torch.arange(corners.numel(), device=uvw.device).view(-1, 8)  # each its corners
+            grads = interpolate_derivatives(corners.view(-1, 1), own, uvw)
+            return interpolate_corners(corners, uvw)[:, 0], torch.cat(grads, 1)
         s = interpolate(raw, vertex_ids, uvw)[:, 0]
         grads = [e[:, 0] for e in interpolate_derivatives(raw, vertex_ids, uvw)]
         if field.activation == "none":
